@@ -51,6 +51,7 @@ Protocol
 """
 from __future__ import annotations
 
+import math
 import warnings
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -353,13 +354,16 @@ class AlphaComponents:
 def alpha_components(basis: SpectralBasis, alphas, n_targets: int, rtol: float | None = None) -> AlphaComponents:
     """The :class:`AlphaComponents` of a fold's basis for ``n_targets`` voxels.
 
-    ``rtol`` (default: the machine epsilon of the basis' dtype) truncates the
-    SVD. ``expand diag(profile_k)`` (K m, r) is multiplied into ``project``
+    ``rtol`` truncates the SVD; its default, ``sqrt(n_train) * eps`` of the
+    basis' dtype, is the relative rounding error of the products that use the
+    components (sums over ``n_train`` rows), so the truncation stays below the
+    precision the predictions have anyway (measured: CV r within 1.1e-6 of
+    the untruncated components in float32, with 7-9 components instead of 10-11). ``expand diag(profile_k)`` (K m, r) is multiplied into ``project``
     once when that is cheaper for ``n_targets`` voxels (the dual form), and
     kept factored when the rank r is small (the primal form, few features).
     """
     dtype = basis.expand.dtype
-    rtol = torch.finfo(dtype).eps if rtol is None else rtol
+    rtol = math.sqrt(basis.project.shape[1]) * torch.finfo(dtype).eps if rtol is None else rtol
     s = basis.eigenvalues.double()
     alphas = torch.as_tensor(np.asarray(alphas, dtype=np.float64), device=s.device)
     weight = basis.expand.double().norm(dim=0)  # (r,)

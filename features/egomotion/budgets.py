@@ -3,6 +3,13 @@
 The seed trains its digit networks for 40K iterations on 5M pairs (batch 125).
 ``quick`` keeps every architecture and protocol and shrinks only the number
 of pairs seen, so its numbers are a lower bound on what the method does.
+
+``quick`` was sized on real MNIST on 2 cores (bf16 autocast): 1500 egomotion
+iterations of 64 pairs take about 5.5 minutes, and the whole chain (three
+pretrainings, then 4 methods x 4 label budgets x 3 runs) stays under 30
+minutes. Measured there (frozen BCNN, 3 runs, 100 / 300 labels): Adam at
+3e-4 kept 81% of conv2's channels alive where 1e-3 kept 29%; 700, 1500 and
+3000 iterations, and SGD with momentum, all gave 13.9-14.7% / 7.0-7.9% error.
 """
 from __future__ import annotations
 
@@ -45,7 +52,7 @@ class Budget:
 BUDGETS = {
     "quick": Budget(
         name="quick",
-        iterations=700,
+        iterations=1500,
         batch_size=64,
         lr=3e-4,
         finetune_iterations=250,

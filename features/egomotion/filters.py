@@ -35,19 +35,15 @@ def filter_grid(weight: torch.Tensor, columns: int | None = None, pad: int = 1) 
 
 def save_filter_figure(weight: torch.Tensor, path: str | Path, title: str, scale: int = 4) -> Path:
     """Write the conv1 grid as a PNG (nearest-neighbour upsampled by ``scale``)."""
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure  # no pyplot: no backend chosen, no global figure state
 
     grid = filter_grid(weight)
     grid = np.kron(grid, np.ones((scale, scale, 1)))
     path = Path(path)
-    fig = plt.figure(figsize=(grid.shape[1] / 100 + 0.2, grid.shape[0] / 100 + 0.5), dpi=100)
+    fig = Figure(figsize=(grid.shape[1] / 100 + 0.2, grid.shape[0] / 100 + 0.5), dpi=100)
     ax = fig.add_axes([0.01, 0.01, 0.98, 0.98 - 0.35 / (grid.shape[0] / 100 + 0.5)])
     ax.imshow(grid, interpolation="nearest")
     ax.set_axis_off()
     fig.suptitle(title, fontsize=8)
     fig.savefig(path, dpi=100)
-    plt.close(fig)
     return path

@@ -6,9 +6,11 @@ between them, one softmax head per dimension. For evaluation the BCNN is
 kept and a fresh top (``F500-D-Op``) is trained on labelled images.
 
 Digits: BCNN ``C96-P-C256-P`` (5x5 kernels, 2x2 pooling), TCNN ``F1000-D-Op``.
-Natural images: BCNN = CaffeNet conv1-conv5 (:func:`features.caffenet.caffenet_trunk`,
-so a trained trunk loads into ``CaffeNet().features``), TCNN
-``C256-C128-F500-D-Op`` (3x3 kernels, padding 1).
+Natural images: BCNN = CaffeNet conv1-conv5 (:func:`features.caffenet.caffenet_trunk`
+up to relu5, so a trained trunk loads into ``CaffeNet().features``), TCNN
+``C256-C128-F500-D-Op`` with 3x3 kernels of stride 2: the seed's KITTI model
+concatenates the two conv5 maps (before pool5) and convolves them with
+stride 2 (its ``conv6``/``conv7``); padding 1 here keeps small crops valid.
 """
 from __future__ import annotations
 
@@ -17,7 +19,7 @@ from torch import nn
 
 from features.caffenet import caffenet_trunk
 
-from .notation import LayerDefaults, build_network, output_shape
+from .notation import LayerDefaults, OutputHeads, build_network, output_shape
 
 DIGIT_BCNN = "C96-P-C256-P"
 DIGIT_TCNN = "F1000-D-Op"
@@ -26,7 +28,7 @@ DIGIT_SIZE = 28
 DIGIT_HEADS = {"tx": 7, "ty": 7, "rotation": 20}
 
 NATURAL_TCNN = "C256-C128-F500-D-Op"
-NATURAL_TCNN_DEFAULTS = LayerDefaults(conv_kernel=3, conv_padding=1)
+NATURAL_TCNN_DEFAULTS = LayerDefaults(conv_kernel=3, conv_stride=2, conv_padding=1)
 NATURAL_HEADS = {"tx": 20, "ty": 20, "zoom": 20, "rotation": 20}
 
 #: The top network trained on labelled images over a frozen (or, for scratch, trainable) BCNN.
@@ -92,16 +94,60 @@ def digit_siamese(with_top: bool = True) -> SiameseNet:
     return SiameseNet(base, top)
 
 
+def he_init(net: nn.Module) -> nn.Module:
+    """He (Kaiming) normal weights, zero biases, for every conv and linear layer.
+
+    torch's default initialisation shrinks the signal at each layer; through
+    CaffeNet's five convolutions (with LRN, no batch norm) and the TCNN's four
+    layers the output and its gradients start near zero and Adam sits on the
+    chance-level plateau for hundreds of iterations. The digit networks are
+    shallow enough to keep torch's default.
+    """
+    heads = {id(m) for o in net.modules() if isinstance(o, OutputHeads) for m in o.heads.values()}
+    for m in net.modules():
+        if isinstance(m, (nn.Conv2d, nn.Linear)):
+            if id(m) in heads:
+                # Small output weights (as Caffe's 0.005-0.01 gaussians): a He-scaled
+                # softmax starts far from uniform, and its large first gradients
+                # silence a whole TCNN layer (observed: conv2 of the TCNN all zero).
+                nn.init.normal_(m.weight, std=0.01)
+            else:
+                nn.init.kaiming_normal_(m.weight, nonlinearity="relu")
+            nn.init.zeros_(m.bias)
+    return net
+
+
+def natural_trunk() -> nn.Sequential:
+    """CaffeNet conv1-pool5 with He initialisation (the egomotion network's starting point)."""
+    return he_init(caffenet_trunk())
+
+
 def natural_siamese(crop_size: int, with_top: bool = True) -> SiameseNet:
-    """CaffeNet conv1-conv5 twice, ``C256-C128-F500-D-Op`` on the concatenated pool5 maps."""
-    base = caffenet_trunk()
+    """CaffeNet conv1-relu5 twice, ``C256-C128-F500-D-Op`` on the concatenated conv5 maps (He init).
+
+    The base is the trunk without pool5 (which has no weights), so its
+    state_dict is the trunk's and loads into ``CaffeNet().features``.
+    """
+    base = natural_trunk()[:-1]
     c, h, w = output_shape(base, (3, crop_size, crop_size))
     top = (
-        build_network(NATURAL_TCNN, (2 * c, h, w), heads=NATURAL_HEADS, defaults=NATURAL_TCNN_DEFAULTS)
+        he_init(build_network(NATURAL_TCNN, (2 * c, h, w), heads=NATURAL_HEADS, defaults=natural_tcnn_defaults(h)))
         if with_top
         else None
     )
     return SiameseNet(base, top)
+
+
+def natural_tcnn_defaults(conv5_size: int) -> LayerDefaults:
+    """The seed's stride-2 TCNN convolutions for 227-pixel crops (13x13 conv5); stride 1 below 9x9.
+
+    The fully connected layer reads the motion off *where* features moved
+    (a position-weighted difference of the two maps is linear in the shift).
+    Two stride-2 convolutions leave a small crop's 5x5 conv5 at 2x2 or 1x1,
+    where that first-order cue is gone and training sits at chance
+    (observed: loss flat at 4 ln 20 for 300+ iterations at 67-99 px crops).
+    """
+    return NATURAL_TCNN_DEFAULTS if conv5_size >= 9 else LayerDefaults(conv_kernel=3, conv_stride=1, conv_padding=1)
 
 
 def finetune_classifier(base: nn.Module, input_shape: tuple[int, ...], n_classes: int) -> Classifier:

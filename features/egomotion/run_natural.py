@@ -91,7 +91,9 @@ def pretrain_natural_command(a) -> None:
 
 
 def finetune_natural_command(a, found) -> None:
-    from features.caffenet import CaffeNet, caffenet_trunk
+    from features.caffenet import CaffeNet
+
+    from .networks import natural_trunk
 
     from .evaluate_natural import layer_features, linear_probes
     from .natural import load_natural_images, photo_crops
@@ -108,7 +110,7 @@ def finetune_natural_command(a, found) -> None:
     trained = CaffeNet()
     trained.load_state_dict(load_state(folder / "caffenet.pt"))
     with seeded(int(cfg["seed"]), "cpu"):
-        untrained = caffenet_trunk()  # the very initialisation egomotion training started from
+        untrained = natural_trunk()  # the very initialisation egomotion training started from
     rows = []
     for network, trunk in (("egomotion", trained.features), ("untrained", untrained)):
         feats = layer_features(trunk, images.images, int(cfg["crop_size"]), device=a.device, fast=fast, progress=not a.quiet)

@@ -214,6 +214,7 @@ def pretrain_natural(
     ranges: CameraRanges = CameraRanges(),
     log_every: int = 50,
     progress: bool = True,
+    optimizer: str = "adam",
 ) -> PretrainResult:
     """Train CaffeNet conv1-conv5 + ``C256-C128-F500-D-Op`` on camera-motion pairs of ``images``.
 
@@ -239,7 +240,7 @@ def pretrain_natural(
                 return egomotion_loss(logits, labels), _accuracies(logits, labels)
 
         start = time.perf_counter()
-        history = train_loop(net, step, iterations, lr, "pretrain natural egomotion", log_every, progress)
+        history = train_loop(net, step, iterations, lr, "pretrain natural egomotion", log_every, progress, optimizer)
         seconds = time.perf_counter() - start
     net = net.to(memory_format=torch.contiguous_format).eval()
     config = {
