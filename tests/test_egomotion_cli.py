@@ -1,6 +1,7 @@
 """The whole chain through ``features.egomotion.cli.main`` at a tiny size, and its errors."""
 import csv
 import json
+import os
 
 import numpy as np
 import pytest
@@ -60,6 +61,9 @@ def test_natural_chain_weights_load_into_caffenet(tmp_path, capsys):
     png = tmp_path / "conv1.png"
     assert main(["filters", "--weights", str(pre / "egomotion"), "--out", str(png)]) == 0
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    umask = os.umask(0)
+    os.umask(umask)
+    assert png.stat().st_mode & 0o777 == 0o666 & ~umask  # not mkstemp's private 0600
     fin, tab = tmp_path / "fin", tmp_path / "tab"
     assert main(["finetune", "--pretrained", str(pre), "--n-images", "40", "--per-category", "3", "--runs", "1",
                  "--out", str(fin), *TINY]) == 0

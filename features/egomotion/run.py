@@ -238,6 +238,9 @@ def run_filters(weights: Path, out: Path, force: bool = False) -> None:
     os.close(fd)
     try:
         save_filter_figure(state[key], tmp, title)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes it private; a figure is for sharing
         os.replace(tmp, out)
     finally:
         if os.path.exists(tmp):
