@@ -7,7 +7,7 @@ its memory must not grow with the collection.
 
 The job: ``p2v simulate --preset tiny``, ``p2v extract --model alexnet``
 (seeded random weights), ``p2v fit``, then ``p2v tuning`` on the embedded
-collection at two sizes (small: 500 and 5,000 images; paper: 2,000 and
+collection at two sizes (small: 256 and 2,560 images; paper: 2,000 and
 20,000). Each run is its own process, so its peak RSS is its own:
 
 * tuning: ``run_tuning`` (images/s as it reports: the streaming loop only);
@@ -34,7 +34,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench.common import Check, cpu_model, summary_line  # noqa: E402
 
-SIZES = {"small": (500, 5000), "paper": (2000, 20000)}
+SIZES = {"small": (256, 2560), "paper": (2000, 20000)}
 BATCH = 64
 
 

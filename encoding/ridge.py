@@ -92,13 +92,30 @@ def _to_torch(a: np.ndarray, device, dtype) -> torch.Tensor:
         return torch.from_numpy(a).to(device=device, dtype=dtype)
 
 
+def _columns(A, cols: slice, device, dtype) -> torch.Tensor:
+    """``A[:, cols]`` for an (n, p) array or memory map, as a tensor that may share memory with ``A``.
+
+    The column slice of a row-major array is strided; numpy would copy it on
+    one thread, torch's next operation reads it in place on all of them (at
+    the seed's largest size numpy's copies left a core idle for seconds).
+    Memory maps are read through their own slicing, a block at a time.
+    """
+    try:
+        whole = torch.from_numpy(A) if isinstance(A, np.ndarray) and not isinstance(A, np.memmap) else None
+    except (TypeError, ValueError):  # byte order or dtype torch cannot view
+        whole = None
+    if whole is None or whole.dim() != 2:
+        return _to_torch(np.asarray(A[:, cols]), device, dtype)
+    return whole[:, cols].to(device=device, dtype=dtype)
+
+
 def _zscored_columns(X, cols: slice, mean=None, scale=None, *, device="cpu", dtype=torch.float32, bound=None):
     """Columns ``cols`` of ``X`` z-scored in ``dtype``, with these rows' statistics unless given.
 
     Returns ``(Z, mean, scale)``; the statistics (float64 arrays) only when computed here.
     With given statistics, ``bound`` clips the z-scores to ``[-bound, bound]``.
     """
-    block = _to_torch(X[:, cols], device, dtype)  # may share memory with X: no in-place ops on it
+    block = _columns(X, cols, device, dtype)  # may share memory with X: no in-place ops on it
     if mean is not None:
         m = torch.as_tensor(mean[cols], device=device, dtype=dtype)
         Z = (block - m).div_(torch.as_tensor(scale[cols], device=device, dtype=dtype))
@@ -467,7 +484,7 @@ def cv_scores(bases: Sequence[SpectralBasis], Y, alphas, *, y_mean=None, voxel_b
     bar = tqdm(total=V, disable=None if progress is None else not progress, leave=False, desc="ridge CV", unit="voxel")
     for batch in _voxel_batches(V, batch_size):
         # voxels first (batch, n): every fold reads its rows as contiguous columns
-        Y_t = _to_torch((np.asarray(Y[:, batch], dtype=np_dtype) - y_mean[batch]).T, device, dtype)
+        Y_t = (_columns(Y, batch, device, dtype) - _to_torch(y_mean[batch], device, dtype)).T.contiguous()
         for f, (comp, pairs, (train, test)) in enumerate(zip(comps, coef_pairs, rows)):
             K = comp.coef.shape[1]
             first = comp.left_t if comp.right_t is None else comp.right_t
@@ -534,7 +551,7 @@ def refit(basis: SpectralBasis, Y, alphas, alpha_index, *, y_mean=None, voxel_ba
     if np.all(alpha_index == alpha_index[0]) and m * r * n_train + m * n_train * V < r * (n_train + m) * V:
         single = (basis.expand * d[:, alpha_index[0]]) @ basis.project
     for batch in _bar(_voxel_batches(V, voxel_batch), progress, desc="ridge refit"):
-        Yb = _to_torch(Y[:, batch], device, dtype)
+        Yb = _columns(Y, batch, device, dtype)
         if y_mean is not None:
             Yb = Yb - torch.as_tensor(y_mean[batch], device=device, dtype=dtype)
         w = single @ Yb if single is not None else basis.expand @ (d[:, index[batch]] * (basis.project @ Yb))
