@@ -44,6 +44,6 @@ def save_filter_figure(weight: torch.Tensor, path: str | Path, title: str, scale
     ax = fig.add_axes([0.01, 0.01, 0.98, 0.98 - 0.35 / (grid.shape[0] / 100 + 0.5)])
     ax.imshow(grid, interpolation="nearest")
     ax.set_axis_off()
-    fig.suptitle(title, fontsize=8)
+    fig.suptitle(title, fontsize=8, wrap=True)  # long sidecar titles would run off a narrow grid
     fig.savefig(path, dpi=100)
     return path
