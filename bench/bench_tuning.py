@@ -52,7 +52,6 @@ def child_tuning(fit: Path, n: int, out: Path) -> dict:
 
 def child_raw(fit: Path, n: int) -> dict:
     """The collection through the rebuilt extractor, batch by batch, features dropped."""
-    import numpy as np
     from features.store import open_store
 
     from encoding.report import load_fit
@@ -74,7 +73,7 @@ def child_raw(fit: Path, n: int) -> dict:
             features = stream.features(images, labels, "cpu")
             del features
     seconds = time.perf_counter() - start
-    return {"images_per_second": coll.n / seconds, "peak_rss_mb": peak_rss_mb(), "n": int(np.int64(coll.n))}
+    return {"images_per_second": coll.n / seconds, "peak_rss_mb": peak_rss_mb(), "n": int(coll.n)}
 
 
 def run_child(kind: str, fit: Path, n: int, out: Path) -> dict:

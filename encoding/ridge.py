@@ -375,7 +375,8 @@ def alpha_components(basis: SpectralBasis, alphas, n_targets: int, rtol: float |
     basis' dtype, is the relative rounding error of the products that use the
     components (sums over ``n_train`` rows), so the truncation stays below the
     precision the predictions have anyway (measured: CV r within 1.1e-6 of
-    the untruncated components in float32, with 7-9 components instead of 10-11). ``expand diag(profile_k)`` (K m, r) is multiplied into ``project``
+    the untruncated components in float32, with 7-9 components instead of
+    10-11). ``expand diag(profile_k)`` (K m, r) is multiplied into ``project``
     once when that is cheaper for ``n_targets`` voxels (the dual form), and
     kept factored when the rank r is small (the primal form, few features).
     """

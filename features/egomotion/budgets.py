@@ -7,9 +7,10 @@ of pairs seen, so its numbers are a lower bound on what the method does.
 ``quick`` was sized on real MNIST on 2 cores (bf16 autocast): 1500 egomotion
 iterations of 64 pairs took 8.6 minutes (SFA 4.6 and 5.3), and the whole
 chain (three pretrainings, then 4 methods x 4 label budgets x 3 runs) 33
-minutes: 10% over the 30 minutes the issue asks (docs/egomotion_quick_mnist). Measured there (frozen BCNN, 3 runs, 100 / 300 labels): Adam at
-3e-4 kept 81% of conv2's channels alive where 1e-3 kept 29%; 700, 1500 and
-3000 iterations, and SGD with momentum, all gave 13.9-14.7% / 7.0-7.9% error.
+minutes: 10% over the 30 minutes the issue asks (docs/egomotion_quick_mnist).
+Measured there (frozen BCNN, 3 runs, 100 / 300 labels): Adam at 3e-4 kept
+81% of conv2's channels alive where 1e-3 kept 29%; 700, 1500 and 3000
+iterations, and SGD with momentum, all gave 13.9-14.7% / 7.0-7.9% error.
 """
 from __future__ import annotations
 

@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import math
 import os
-import tempfile
 import time
 from pathlib import Path
 
@@ -234,15 +233,11 @@ def run_filters(weights: Path, out: Path, force: bool = False) -> None:
     if sidecar.is_file():
         title += " (" + read_json(sidecar).get("trained", "")[:60] + ")"
     out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".png", dir=out.parent, prefix=f".{out.stem}.")
-    os.close(fd)
+    # a sibling written then renamed, as the stores' files are (an ordinary file: the umask's mode)
+    tmp = out.with_name(f".{out.stem}.tmp-{os.getpid()}.png")
     try:
         save_filter_figure(state[key], tmp, title)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes it private; a figure is for sharing
         os.replace(tmp, out)
     finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+        tmp.unlink(missing_ok=True)
     say(f"wrote {out} ({out.stat().st_size // 1024} KB, {state[key].shape[0]} filters)")
