@@ -151,7 +151,17 @@ def _peak_gb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
 
 
-def _run_phase(args: list[str]) -> dict:
+def _run_phase(args: list[str], replaces: Path | None = None) -> dict:
+    """Run one phase in a fresh process, after removing the store it ``replaces`` and flushing the page cache.
+
+    Both are untimed preparation: deleting the last run's 2 MB per image, and the
+    write-back of its dirty pages, would otherwise land inside the next timed run
+    (measured: 1.0 s of unlink in a 10.5 s store run; runs of identical work
+    varied from 10.5 to 14.6 s while the previous run's pages were written back).
+    """
+    if replaces is not None:
+        shutil.rmtree(replaces, ignore_errors=True)
+    os.sync()
     proc = subprocess.run([sys.executable, __file__, *args], capture_output=True, text=True, cwd=ROOT)
     if proc.returncode != 0:
         sys.stderr.write(proc.stdout + proc.stderr)
@@ -216,9 +226,11 @@ def main() -> int:
     # Alternate the sides and keep each one's best run: on a shared machine the load
     # changes between runs more than the sides differ from one run to the next.
     for _ in range(a.repeats):
-        runs["fast"].append(_run_phase(["--phase", "store", "--fast", "--dtype", a.dtype, "--out", str(fast_dir), *common]))
+        runs["fast"].append(_run_phase(["--phase", "store", "--fast", "--dtype", a.dtype, "--out", str(fast_dir), *common],
+                                       replaces=fast_dir))
         if a.fp32_store:
-            runs["fp32"].append(_run_phase(["--phase", "store", "--dtype", "float32", "--out", str(exact_dir), *common]))
+            runs["fp32"].append(_run_phase(["--phase", "store", "--dtype", "float32", "--out", str(exact_dir), *common],
+                                           replaces=exact_dir))
         runs["plain"].append(_run_phase(["--phase", "plain", "--out", *map(str, dirs), *common]))
     best = {k: max(v, key=lambda run: run["images_per_s"]) if v else None for k, v in runs.items()}
     fast, exact, plain = best["fast"], best["fp32"], best["plain"]
