@@ -164,7 +164,8 @@ def float64_reference(d: Data, grid, voxels, alpha_index) -> np.ndarray:
     for a in np.unique(alpha_index[voxels]):
         sel = alpha_index[voxels] == a
         Y = d.Y_train[:, voxels[sel]].astype(np.float64)
-        r[sel] = pearson_r(d.Y_test[:, voxels[sel]], Ridge(alpha=grid[a]).fit(Xz, Y).predict(Xz_test))
+        pred = Ridge(alpha=grid[a]).fit(Xz, Y).predict(Xz_test).reshape(len(Xz_test), -1)  # one voxel: 1-d
+        r[sel] = pearson_r(d.Y_test[:, voxels[sel]], pred)
     return r
 
 
