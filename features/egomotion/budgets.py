@@ -4,13 +4,16 @@ The seed trains its digit networks for 40K iterations on 5M pairs (batch 125).
 ``quick`` keeps every architecture and protocol and shrinks only the number
 of pairs seen, so its numbers are a lower bound on what the method does.
 
-``quick`` was sized on real MNIST on 2 cores (bf16 autocast): 1500 egomotion
-iterations of 64 pairs took 8.6 minutes (SFA 4.6 and 5.3), and the whole
-chain (three pretrainings, then 4 methods x 4 label budgets x 3 runs) 33
-minutes: 10% over the 30 minutes the issue asks (docs/egomotion_quick_mnist).
-Measured there (frozen BCNN, 3 runs, 100 / 300 labels): Adam at 3e-4 kept
-81% of conv2's channels alive where 1e-3 kept 29%; 700, 1500 and 3000
-iterations, and SGD with momentum, all gave 13.9-14.7% / 7.0-7.9% error.
+``quick`` was sized on real MNIST on 2 cores (bf16 autocast), whole chain
+(three pretrainings, then 4 methods x 4 label budgets x 3 runs) timed in one
+run on an otherwise idle machine: 1100 iterations of 64 pairs, egomotion
+356 s, SFA 199 s and 189 s, finetuning 617 s, 23 minutes in all
+(docs/egomotion_quick_mnist). An earlier run at 1500 iterations gave the same
+errors within the run-to-run spread (13.9 / 7.2% vs 14.0 / 7.5% at 100 / 300
+labels for egomotion). Measured there (frozen BCNN, 3 runs, 100 / 300
+labels): Adam at 3e-4 kept 81% of conv2's channels alive where 1e-3 kept
+29%; 700, 1500 and 3000 iterations, and SGD with momentum, all gave
+13.9-14.7% / 7.0-7.9% error.
 """
 from __future__ import annotations
 
@@ -53,7 +56,7 @@ class Budget:
 BUDGETS = {
     "quick": Budget(
         name="quick",
-        iterations=1500,
+        iterations=1100,
         batch_size=64,
         lr=3e-4,
         finetune_iterations=250,
