@@ -1,8 +1,8 @@
-"""Atomic output directories: built in a temporary sibling, renamed when complete.
+"""Atomic outputs: built in a temporary sibling, renamed when complete.
 
-A reader never sees a half-written result: either the finished directory is
-there, or nothing is (a killed job leaves only a ``.<name>.tmp-*`` sibling,
-which the next run removes).
+A reader never sees a half-written result: either the finished directory (or
+file) is there, or nothing new is (a killed job leaves only a ``.<name>.tmp-*``
+sibling; the next run removes stale directories).
 """
 from __future__ import annotations
 
@@ -10,6 +10,7 @@ import contextlib
 import os
 import shutil
 import tempfile
+import threading
 from pathlib import Path
 from typing import Iterator
 
@@ -42,3 +43,21 @@ def atomic_directory(out: str | Path, force: bool = False) -> Iterator[Path]:
         shutil.rmtree(trash, ignore_errors=True)
     else:
         os.replace(tmp, out)
+
+
+@contextlib.contextmanager
+def atomic_file(path: str | Path) -> Iterator[Path]:
+    """Yield a sibling path to write; it replaces ``path`` when the block succeeds.
+
+    The sibling keeps ``path``'s suffix (writers that infer the format from it,
+    such as matplotlib, still work) and names the process and thread, so
+    concurrent writers never share it. On any exception it is removed and
+    ``path`` is untouched.
+    """
+    path = Path(path)
+    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}-{threading.get_ident()}{path.suffix}")
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)

@@ -45,6 +45,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from .atomic import atomic_file
 from .errors import InputError
 
 NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
@@ -336,9 +337,8 @@ def is_done(plan: SweepPlan, unit: Unit, fingerprint: str) -> bool:
 def _write_json(path: Path, value: dict) -> None:
     # write then rename: a reader sees the old marker or the new one, never half of one
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{threading.get_ident()}")
-    tmp.write_text(json.dumps(value, indent=2) + "\n")
-    os.replace(tmp, path)
+    with atomic_file(path) as tmp:
+        tmp.write_text(json.dumps(value, indent=2) + "\n")
 
 
 # ---------------------------------------------------------------- running units
@@ -605,9 +605,8 @@ def _summarise(plan: SweepPlan, outcomes: list[UnitOutcome], verbose: bool = Tru
         counts = ", ".join(f"{sum(o.status == s for o in outcomes)} {s}" for s in ("done", "skipped", "failed"))
         markdown = f"# Sweep {plan.out.name}\n\nUnits: {counts}.\n\n" + table.to_markdown()
         for name, text in (("summary.md", markdown), ("summary.csv", table.to_csv())):
-            tmp = plan.out / f".{name}.tmp"
-            tmp.write_text(text)
-            os.replace(tmp, plan.out / name)
+            with atomic_file(plan.out / name) as tmp:
+                tmp.write_text(text)
         if verbose:
             print(f"\nsweep {plan.out}: {counts}; ROI reports in {plan.out / 'reports'}\n")
             print(table.to_markdown())

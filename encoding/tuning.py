@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import resource
 import shutil
 import time
@@ -34,7 +33,7 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from .atomic import atomic_directory
+from .atomic import atomic_directory, atomic_file
 from .errors import InputError
 from .report import FitDirectory, load_fit, study_rois
 
@@ -395,10 +394,9 @@ def _checkpoint_dir(out: Path) -> Path:
 
 def _save_checkpoint(directory: Path, config: dict, state: Extremes, next_image: int) -> None:
     directory.mkdir(parents=True, exist_ok=True)
-    tmp = directory / "state.tmp.npz"
-    np.savez(tmp, top_values=state.top_values, top_index=state.top_index, bottom_values=state.bottom_values,
-             bottom_index=state.bottom_index, next_image=np.int64(next_image))
-    os.replace(tmp, directory / "state.npz")
+    with atomic_file(directory / "state.npz") as tmp:
+        np.savez(tmp, top_values=state.top_values, top_index=state.top_index, bottom_values=state.bottom_values,
+                 bottom_index=state.bottom_index, next_image=np.int64(next_image))
     (directory / "config.json").write_text(json.dumps(config, indent=2, sort_keys=True) + "\n")
 
 

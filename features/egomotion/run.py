@@ -18,14 +18,13 @@ Output folders are written atomically (:func:`encoding.atomic.atomic_directory`)
 from __future__ import annotations
 
 import math
-import os
 import time
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from encoding.atomic import atomic_directory
+from encoding.atomic import atomic_directory, atomic_file
 from encoding.errors import InputError
 
 from .budgets import get_budget
@@ -233,11 +232,6 @@ def run_filters(weights: Path, out: Path, force: bool = False) -> None:
     if sidecar.is_file():
         title += " (" + read_json(sidecar).get("trained", "")[:60] + ")"
     out.parent.mkdir(parents=True, exist_ok=True)
-    # a sibling written then renamed, as the stores' files are (an ordinary file: the umask's mode)
-    tmp = out.with_name(f".{out.stem}.tmp-{os.getpid()}.png")
-    try:
+    with atomic_file(out) as tmp:  # an ordinary file: the umask's mode
         save_filter_figure(state[key], tmp, title)
-        os.replace(tmp, out)
-    finally:
-        tmp.unlink(missing_ok=True)
     say(f"wrote {out} ({out.stat().st_size // 1024} KB, {state[key].shape[0]} filters)")
