@@ -36,7 +36,7 @@ from sklearn.model_selection import KFold
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench.common import Check, cpu_model, matmul_rate, measure, mib, summary_line  # noqa: E402
-from encoding.ridge import RidgeCV, default_alphas, kfold_splits, pearson_r  # noqa: E402
+from encoding.ridge import RidgeCV, _gram_blocks, default_alphas, kfold_splits, pearson_r  # noqa: E402
 
 N_TRAIN, N_TEST, N_FOLDS = 1260, 126, 5
 SIZES = {
@@ -131,7 +131,8 @@ def matmul_flops(p: int, V: int, components: list[int], per_voxel: bool) -> floa
     """Matmul FLOPs of our dual-form fit + test scoring (eigendecompositions not
     counted); fold f computes ``components[f]`` (K) alpha components."""
     n = N_TRAIN
-    kernel = 2.0 * n * n * p
+    # the kernel's block upper triangle (encoding.ridge._add_gram), not the full n x n product
+    kernel = sum(2.0 * (b - a) * (n - a) * p for a, b in _gram_blocks(n))
     folds = 0.0
     for (train, test), K in zip(kfold_splits(n, N_FOLDS), components):
         n_tr, m = len(train), len(test)

@@ -161,21 +161,49 @@ class ZScoredFeatures:
     features: torch.Tensor  # (n, p)
 
 
+#: Rows per block of the symmetric kernel update (see :func:`_add_gram`).
+GRAM_BLOCK_ROWS = 420
+
+
+def _gram_blocks(n: int) -> list[tuple[int, int]]:
+    edges = np.linspace(0, n, max(1, round(n / GRAM_BLOCK_ROWS)) + 1).astype(int)
+    return list(zip(edges[:-1], edges[1:]))
+
+
+def _add_gram(K: torch.Tensor, Z: torch.Tensor, blocks: list[tuple[int, int]]) -> None:
+    """``K += Z Z^T`` on the block upper triangle only (rows ``a:b``, columns ``a:``).
+
+    The kernel is symmetric, so half of a full product is repeated work (a
+    BLAS ``syrk``, which torch does not expose). Three row blocks at the seed's
+    1,260 rows do 2/3 of the FLOPs in large GEMMs: 27% less time than one
+    ``addmm`` (bench/RESULTS.md). :func:`_mirror_upper` fills the rest.
+    """
+    for a, b in blocks:
+        K[a:b, a:].addmm_(Z[a:b], Z[a:].T)
+
+
+def _mirror_upper(K: torch.Tensor) -> torch.Tensor:
+    """The symmetric matrix whose upper triangle (diagonal included) is ``K``'s."""
+    return torch.triu(K) + torch.triu(K, 1).T
+
+
 def zscore_kernel(X, chunk_size=None, *, device="cpu", dtype=torch.float32, progress=None) -> ZScoredKernel:
     """Z-score ``X`` (n, p) with its own statistics and accumulate ``K = Xz Xz^T``.
 
     ``chunk_size`` columns are read, z-scored and added to ``K`` at a time, so
     ``X`` may be a memory map much larger than memory; one pass over ``X``.
+    Only the upper triangle is accumulated; the result is exactly symmetric.
     """
     n, p = X.shape
     K = torch.zeros(n, n, device=device, dtype=dtype)
+    blocks = _gram_blocks(n)
     means, scales = [], []
     for cols in _bar(_column_chunks(p, chunk_size), progress, desc="kernel"):
         Z, mean, scale = _zscored_columns(X, cols, device=device, dtype=dtype)
-        K.addmm_(Z, Z.T)
+        _add_gram(K, Z, blocks)
         means.append(mean)
         scales.append(scale)
-    return ZScoredKernel(np.concatenate(means), np.concatenate(scales), K)
+    return ZScoredKernel(np.concatenate(means), np.concatenate(scales), _mirror_upper(K))
 
 
 def zscore_features(X, chunk_size=None, mean=None, scale=None, *, device="cpu", dtype=torch.float32,

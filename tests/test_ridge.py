@@ -3,13 +3,14 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from sklearn.linear_model import Ridge
 from sklearn.model_selection import KFold
 
 from encoding import RidgeCV
-from encoding.ridge import default_alphas, kfold_splits
+from encoding.ridge import default_alphas, kfold_splits, zscore_kernel
 
 TOL = {np.float64: 1e-8, np.float32: 1e-4}
 
@@ -292,3 +293,15 @@ def test_solver_matches_closed_form_property(n, p, V, log_alpha, solver, chunk_s
     coef = model.coef_for(np.arange(V))
     np.testing.assert_allclose(coef, w, rtol=0, atol=1e-8 * max(np.abs(w).max(), 1e-12))
     np.testing.assert_allclose(model.predict(X), Xc @ w + Y.mean(0), rtol=0, atol=1e-8 * np.abs(Y).max())
+
+
+@pytest.mark.parametrize("n", [50, 900, 1300])  # one, two and three row blocks of the symmetric update
+def test_zscore_kernel_is_the_full_gram_matrix(n):
+    """The block upper-triangle update plus mirroring equals Xz Xz^T, exactly symmetric."""
+    X, _ = make_problem(n, 30, 1, seed=3)
+    Xz = zscore_like_sklearn(X)[0]
+    zk = zscore_kernel(X, chunk_size=7, dtype=torch.float64)
+    K = zk.kernel.numpy()
+    assert np.array_equal(K, K.T)
+    assert rel_err(K, Xz @ Xz.T) < 1e-12
+    np.testing.assert_allclose(zk.mean, X.mean(0), rtol=1e-12)
