@@ -3,7 +3,8 @@ from __future__ import annotations
 
 import csv
 import json
-import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -178,53 +179,59 @@ def test_bad_input(fitted, tmp_path):
         run_tuning(fit, tmp_path / "T")
 
 
-def _status_kb(key: str) -> int:
+# Run in a fresh interpreter: the peak of one tuning run, from the RSS after the imports.
+_PEAK_SCRIPT = """
+import ctypes, json, sys
+from pathlib import Path
+import torch
+from encoding.tuning import run_tuning
+
+def kb(key):
     with open("/proc/self/status") as f:
         return [int(line.split()[1]) for line in f if line.startswith(key)][0]
 
+try:  # glibc: fixed thresholds (see peak_in_fresh_process)
+    libc = ctypes.CDLL(None)
+    libc.mallopt(-3, 64 * 1024)  # M_MMAP_THRESHOLD: blocks of 64 KiB and more always mmapped, freed back at once
+    libc.mallopt(-1, 128 * 1024)  # M_TRIM_THRESHOLD
+except (OSError, AttributeError):
+    pass
+torch.set_num_threads(1)
+fit, out, collection = map(Path, sys.argv[1:4])
+start = kb("VmRSS:")
+run_tuning(fit, out, collection=collection, voxels=[0], k=6, batch_size=64)
+print(json.dumps([kb("VmHWM:"), start]))
+"""
 
-def peak_in_child(run) -> tuple[int, int]:
-    """(peak RSS, RSS at start) in kB of ``run()`` in a forked child process.
 
-    Forked, not spawned: the child starts with everything imported (as DataLoader
-    workers do), so the measurement costs no second import of torch. Its VmHWM
-    starts at the RSS it inherits, the same for every child.
+def peak_in_fresh_process(fit: Path, out: Path, collection: Path) -> tuple[int, int]:
+    """(peak RSS, RSS after the imports) in kB of one tuning run in a new interpreter.
+
+    Not a fork of pytest: after the notebooks and the other tuning tests, a
+    forked child's peak moved by 3.7-6.5 MB between runs of the same work (what
+    the parent had allocated and freed before), enough to fail a 10% bound on
+    flat memory with nothing held. glibc's malloc also raises its mmap threshold
+    each time a large block is freed, after which blocks of that size stay
+    resident: the peak then depends on the order of frees, not on what the run
+    holds (measured: 400 vs 4,000 images 1.01-1.10 apart with the default
+    thresholds, within 0.1% with fixed ones).
     """
-    read, write = os.pipe()
-    pid = os.fork()
-    if pid == 0:  # the child: never return into pytest
-        code = 0
-        try:
-            os.close(read)
-            torch.set_num_threads(1)
-            start = _status_kb("VmRSS:")
-            run()
-            payload = json.dumps([_status_kb("VmHWM:"), start])
-        except BaseException as exc:  # noqa: BLE001  (reported to the parent)
-            payload, code = json.dumps({"error": repr(exc)}), 1
-        os.write(write, payload.encode())
-        os._exit(code)
-    os.close(write)
-    data = b""
-    while chunk := os.read(read, 65536):
-        data += chunk
-    os.close(read)
-    _, status = os.waitpid(pid, 0)
-    result = json.loads(data)
-    assert status == 0, result
-    return tuple(result)
+    done = subprocess.run([sys.executable, "-c", _PEAK_SCRIPT, str(fit), str(out), str(collection)],
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    return tuple(json.loads(done.stdout.strip().splitlines()[-1]))
 
 
-@pytest.mark.skipif(not (hasattr(os, "fork") and Path("/proc/self/status").exists()), reason="needs fork and /proc")
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="needs /proc")
 def test_peak_memory_does_not_grow_with_the_collection(fitted, tmp_path):
     rng = np.random.default_rng(0)
     peaks = {}
     for n in (400, 4000):
         np.save(tmp_path / f"c{n}.npy", rng.integers(0, 256, (n, SIZE, SIZE, 3), dtype=np.uint8))
-        peaks[n] = peak_in_child(lambda: run_tuning(fitted["root"] / "FIT", tmp_path / f"out{n}",
-                                                    collection=tmp_path / f"c{n}.npy", voxels=[0], k=6, batch_size=64))
+        peaks[n] = peak_in_fresh_process(fitted["root"] / "FIT", tmp_path / f"out{n}", tmp_path / f"c{n}.npy")
     assert json.loads((tmp_path / "out4000" / "tuning.json").read_text())["n_images"] == 4000
-    (small, _), (large, _) = peaks[400], peaks[4000]
-    growth = {n: peak - start for n, (peak, start) in peaks.items()}  # kB above the inherited RSS
-    assert large <= 1.10 * small, (peaks, growth)
-    assert growth[4000] <= 1.10 * growth[400], (peaks, growth)
+    growth = {n: peak - start for n, (peak, start) in peaks.items()}  # kB above the RSS after the imports
+    # Holding a quarter of the 3,600 extra images (2.6 MB of 10.5) would fail; the run itself
+    # (model, store, one batch: ~240 MB) measured 8 kB apart at the two sizes
+    extra_images_kb = (4000 - 400) * SIZE * SIZE * 3 / 1024
+    assert growth[4000] - growth[400] <= 0.25 * extra_images_kb, (peaks, growth)
