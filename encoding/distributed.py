@@ -185,40 +185,32 @@ def _column_means(Y: np.ndarray) -> np.ndarray:
 def build_space(unit: SpaceUnit) -> SpaceBases:
     """Z-score the space's training features, form the kernel (or ``Xz``) and the bases of every fold.
 
-    The composition of :meth:`encoding.ridge.RidgeCV.fit` up to the CV scores,
-    plus the test-side factor of its ``predict``.
+    :func:`encoding.ridge.fitted_bases`, as :meth:`encoding.ridge.RidgeCV.fit`
+    calls it, plus the test-side factor of its ``predict``.
     """
     import torch
 
     from features.store import open_store
 
-    from .ridge import (compute_dtype, cross_kernel, dual_bases, kfold_splits, primal_bases, zscore_features,
-                        zscore_kernel)
+    from .ridge import compute_dtype, cross_kernel, fitted_bases, kfold_splits, resolve_solver, zscore_features
 
     start = time.perf_counter()
     X = open_store(unit.store).load(unit.space)
     X_train, X_test = X[: unit.n_train], X[unit.n_train:]
     n, p = X_train.shape
-    splits = kfold_splits(n, unit.cv)
-    device, dtype = torch.device(unit.device), compute_dtype(X.dtype)
-    solver = unit.solver if unit.solver != "auto" else ("primal" if p < n else "dual")
-    common = dict(device=device, dtype=dtype)
+    solver = resolve_solver(unit.solver, n, p)
+    common = dict(device=torch.device(unit.device), dtype=compute_dtype(X.dtype))
+    fb = fitted_bases(X_train, kfold_splits(n, unit.cv), solver, unit.chunk_size, progress=False, **common)
     bound = float(np.sqrt(n))  # test z-scores are clipped where RidgeCV clips them (its z_bound_)
     if solver == "dual":
-        zk = zscore_kernel(X_train, unit.chunk_size, progress=False, **common)
-        *folds, full = dual_bases(zk.kernel, splits + [(None, None)])
-        offset = zk.kernel.mean(0)
-        test_left = cross_kernel(X_test, X_train, zk.mean, zk.scale, unit.chunk_size, progress=False, bound=bound,
+        test_left = cross_kernel(X_test, X_train, fb.mean, fb.scale, unit.chunk_size, progress=False, bound=bound,
                                  **common)
     else:
-        zf = zscore_features(X_train, unit.chunk_size, **common)
-        *folds, full = primal_bases(zf.features, splits + [(None, None)])
-        offset = zf.features.mean(0)
-        test_left = zscore_features(X_test, unit.chunk_size, zf.mean, zf.scale, bound=bound, **common).features
+        test_left = zscore_features(X_test, unit.chunk_size, fb.mean, fb.scale, bound=bound, **common).features
     if not torch.isfinite(test_left).all():
         raise InputError(f"test-image features of space {unit.space!r} have non-finite values", unit.store)
-    return SpaceBases(unit.space, solver, int(p), dtype, unit.device, folds, full, offset, test_left,
-                      time.perf_counter() - start)
+    return SpaceBases(unit.space, solver, int(p), common["dtype"], unit.device, fb.folds, fb.full, fb.offset,
+                      test_left, time.perf_counter() - start)
 
 
 def cv_batch(bases: SpaceBases, batch: VoxelBatch, alphas: np.ndarray) -> BatchScores:

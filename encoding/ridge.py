@@ -343,6 +343,53 @@ def primal_bases(Xz: torch.Tensor, splits, dtype=None) -> list[SpectralBasis]:
     return _map_single_threaded(basis, list(splits), Xz.device)
 
 
+def resolve_solver(solver: str, n: int, p: int) -> str:
+    """``"auto"`` is the primal form when features are fewer than samples, else the dual (kernel) form."""
+    if solver not in SOLVERS:
+        raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
+    return solver if solver != "auto" else ("primal" if p < n else "dual")
+
+
+@dataclass
+class FittedBases:
+    """Everything the fit needs from the training features: the bases of every fold and of the refit.
+
+    Attributes
+    ----------
+    solver : {"primal", "dual"}
+    mean, scale : ndarray of shape (p,)
+        Training statistics of the z-scoring (float64).
+    folds : list of SpectralBasis
+        One per CV split.
+    full : SpectralBasis
+        The refit on all training rows.
+    offset : Tensor of shape (n,) or (p,)
+        Training mean of the kernel's rows (dual) or of ``Xz`` (primal): the
+        refit centres exactly; what ``Xz``'s rounded centring leaves over goes
+        into the intercept.
+    """
+
+    solver: str
+    mean: np.ndarray
+    scale: np.ndarray
+    folds: list[SpectralBasis]
+    full: SpectralBasis
+    offset: torch.Tensor
+
+
+def fitted_bases(X, splits, solver: str, chunk_size=None, *, device="cpu", dtype=torch.float32,
+                 progress=None) -> FittedBases:
+    """Z-score ``X`` (n, p), then the spectral bases of every split and of the refit (``solver`` resolved)."""
+    common = dict(device=device, dtype=dtype)
+    if solver == "dual":
+        zk = zscore_kernel(X, chunk_size, progress=progress, **common)
+        *folds, full = dual_bases(zk.kernel, list(splits) + [(None, None)])
+        return FittedBases(solver, zk.mean, zk.scale, folds, full, zk.kernel.mean(0))
+    zf = zscore_features(X, chunk_size, **common)
+    *folds, full = primal_bases(zf.features, list(splits) + [(None, None)])
+    return FittedBases(solver, zf.mean, zf.scale, folds, full, zf.features.mean(0))
+
+
 def kfold_splits(n: int, cv) -> list[tuple[np.ndarray, np.ndarray]]:
     """``cv`` contiguous folds in scikit-learn ``KFold(cv, shuffle=False)`` order,
     or ``cv`` itself as a list of ``(train, test)`` index arrays."""
@@ -689,34 +736,20 @@ class RidgeCV:
         n, p = X.shape
         if Y.shape[0] != n:
             raise ValueError(f"X and Y must have the same number of rows, got {n} and {Y.shape[0]}")
-        if self.solver not in SOLVERS:
-            raise ValueError(f"solver must be one of {SOLVERS}, got {self.solver!r}")
+        solver = resolve_solver(self.solver, n, p)
         alphas = _check_alphas(self.alphas)
         splits = kfold_splits(n, self.cv)
         device, dtype = torch.device(self.device), compute_dtype(X.dtype)
-        solver = self.solver if self.solver != "auto" else ("primal" if p < n else "dual")
         common = dict(device=device, dtype=dtype, progress=self.progress)
 
         y_mean = _column_means(Y)
-        if solver == "dual":
-            zk = zscore_kernel(X, self.chunk_size, **common)
-            mean, scale = zk.mean, zk.scale
-            *bases, full = dual_bases(zk.kernel, splits + [(None, None)])
-            # The refit centres the kernel exactly; what Xz's rounded centring
-            # leaves over goes into the intercept (kernel row means)
-            offset = zk.kernel.mean(0)
-            del zk
-        else:
-            zf = zscore_features(X, self.chunk_size, device=device, dtype=dtype)
-            mean, scale = zf.mean, zf.scale
-            *bases, full = primal_bases(zf.features, splits + [(None, None)])
-            offset = zf.features.mean(0)
-            del zf
-        cv = cv_scores(bases, Y, alphas, y_mean=y_mean, voxel_batch=self.voxel_batch, **common)
-        del bases
+        fb = fitted_bases(X, splits, solver, self.chunk_size, **common)
+        cv = cv_scores(fb.folds, Y, alphas, y_mean=y_mean, voxel_batch=self.voxel_batch, **common)
         mean_scores = cv.scores.mean(0)
         choice = select_alphas(mean_scores, alphas, self.alpha_per_voxel)
-        weights = refit(full, Y, alphas, choice.index, y_mean=y_mean, **common)
+        weights = refit(fb.full, Y, alphas, choice.index, y_mean=y_mean, **common)
+        mean, scale, offset = fb.mean, fb.scale, fb.offset
+        del fb
 
         self.alphas_ = alphas
         self.cv_splits_ = splits
