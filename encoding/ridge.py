@@ -183,8 +183,9 @@ def _add_gram(K: torch.Tensor, Z: torch.Tensor, blocks: list[tuple[int, int]]) -
 
 
 def _mirror_upper(K: torch.Tensor) -> torch.Tensor:
-    """The symmetric matrix whose upper triangle (diagonal included) is ``K``'s."""
-    return torch.triu(K) + torch.triu(K, 1).T
+    """``K`` made symmetric from its upper triangle (diagonal included), in place: one n x n temporary."""
+    K.triu_()
+    return K.add_(K.triu(1).T)
 
 
 def zscore_kernel(X, chunk_size=None, *, device="cpu", dtype=torch.float32, progress=None) -> ZScoredKernel:
