@@ -192,24 +192,23 @@ def build_space(unit: SpaceUnit) -> SpaceBases:
 
     from features.store import open_store
 
-    from .ridge import compute_dtype, cross_kernel, fitted_bases, kfold_splits, resolve_solver, zscore_features
+    from .ridge import compute_dtype, cross_kernel, fitted_bases, kfold_splits, zscore_features
 
     start = time.perf_counter()
     X = open_store(unit.store).load(unit.space)
     X_train, X_test = X[: unit.n_train], X[unit.n_train:]
     n, p = X_train.shape
-    solver = resolve_solver(unit.solver, n, p)
     common = dict(device=torch.device(unit.device), dtype=compute_dtype(X.dtype))
-    fb = fitted_bases(X_train, kfold_splits(n, unit.cv), solver, unit.chunk_size, progress=False, **common)
+    fb = fitted_bases(X_train, kfold_splits(n, unit.cv), unit.solver, unit.chunk_size, progress=False, **common)
     bound = float(np.sqrt(n))  # test z-scores are clipped where RidgeCV clips them (its z_bound_)
-    if solver == "dual":
+    if fb.solver == "dual":
         test_left = cross_kernel(X_test, X_train, fb.mean, fb.scale, unit.chunk_size, progress=False, bound=bound,
                                  **common)
     else:
         test_left = zscore_features(X_test, unit.chunk_size, fb.mean, fb.scale, bound=bound, **common).features
     if not torch.isfinite(test_left).all():
         raise InputError(f"test-image features of space {unit.space!r} have non-finite values", unit.store)
-    return SpaceBases(unit.space, solver, int(p), common["dtype"], unit.device, fb.folds, fb.full, fb.offset,
+    return SpaceBases(unit.space, fb.solver, int(p), common["dtype"], unit.device, fb.folds, fb.full, fb.offset,
                       test_left, time.perf_counter() - start)
 
 

@@ -378,9 +378,10 @@ class FittedBases:
     offset: torch.Tensor
 
 
-def fitted_bases(X, splits, solver: str, chunk_size=None, *, device="cpu", dtype=torch.float32,
+def fitted_bases(X, splits, solver: str = "auto", chunk_size=None, *, device="cpu", dtype=torch.float32,
                  progress=None) -> FittedBases:
-    """Z-score ``X`` (n, p), then the spectral bases of every split and of the refit (``solver`` resolved)."""
+    """Z-score ``X`` (n, p), then the spectral bases of every split and of the refit (see :func:`resolve_solver`)."""
+    solver = resolve_solver(solver, *X.shape)
     common = dict(device=device, dtype=dtype)
     if solver == "dual":
         zk = zscore_kernel(X, chunk_size, progress=progress, **common)
@@ -749,8 +750,6 @@ class RidgeCV:
         mean_scores = cv.scores.mean(0)
         choice = select_alphas(mean_scores, alphas, self.alpha_per_voxel)
         weights = refit(fb.full, Y, alphas, choice.index, y_mean=y_mean, **common)
-        mean, scale, offset = fb.mean, fb.scale, fb.offset
-        del fb
 
         self.alphas_ = alphas
         self.cv_splits_ = splits
@@ -759,9 +758,9 @@ class RidgeCV:
         self.cv_scores_ = choice.cv_scores
         self.alpha_index_ = choice.index
         self.alpha_ = choice.alphas if self.alpha_per_voxel else float(choice.alphas[0])
-        self.mean_, self.scale_ = mean, scale
+        self.mean_, self.scale_ = fb.mean, fb.scale
         self.z_bound_ = float(np.sqrt(n))  # new data's z-scores are clipped here (module docstring)
-        self.intercept_ = y_mean - offset.cpu().double().numpy() @ weights
+        self.intercept_ = y_mean - fb.offset.cpu().double().numpy() @ weights
         self.solver_, self.n_features_in_, self.dtype_ = solver, p, dtype
         if solver == "dual":
             self.dual_coef_, self.X_fit_ = weights, X
