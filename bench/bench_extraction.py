@@ -125,7 +125,9 @@ def phase_plain(images_file: Path, store_dirs: list[Path], batch_size: int, thre
     stores = [open_store(d) for d in store_dirs]
     stats = [{} for _ in stores]
     max_abs = [0.0 for _ in stores]
-    forward(np.ascontiguousarray(images[:2]))  # warm-up, as the store side's agreement check warms it
+    # untimed warm-up (first-call kernel set-up, ~3% of the small run); the store side is timed cold, its
+    # agreement check included
+    forward(np.ascontiguousarray(images[:2]))
     timed = cpu = 0.0
     for start in range(0, len(images), batch_size):
         t0, c0 = time.perf_counter(), time.process_time()
