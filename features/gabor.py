@@ -223,7 +223,7 @@ class _DenseLevel:
 
 @dataclass
 class _PatchLevel:
-    index: torch.Tensor  # (P, n): each position's window in the padded, flattened image
+    index: torch.Tensor  # (P, n): each position's window in the flattened image; outside it, H * W (a row of zeros)
     kernels: torch.Tensor  # (P, 2K, n): sine rows, then cosine rows
     sums: torch.Tensor  # (P, 2K, 1): responses to a uniform image of 1 (pixels inside it only)
     channel_ids: torch.Tensor  # (P, K); -1 marks an empty slot (zero kernel)
@@ -289,12 +289,6 @@ def _build_bank(channels: GaborChannels, image_size: tuple, mask_threshold: floa
         dense = [_DenseLevel(torch.as_tensor(bank, dtype=dtype, device=device),
                              torch.as_tensor(bank.sum(1), dtype=_accumulator(dtype), device=device),
                              torch.as_tensor(ids, device=device))]
-    pad_v = pad_h = 0
-    for env, ids, hv, hh in patch_specs:
-        rows = np.rint(channels.centerv[ids] / dv).astype(int)
-        cols = np.rint(channels.centerh[ids] / dh).astype(int)
-        pad_v = max(pad_v, hv - rows.min(), rows.max() + hv - (height - 1))
-        pad_h = max(pad_h, hh - cols.min(), cols.max() + hh - (width - 1))
     patches = []
     for env, ids, hv, hh in patch_specs:
         centers = np.stack([channels.centerh[ids], channels.centerv[ids]], axis=1)
@@ -307,19 +301,21 @@ def _build_bank(channels: GaborChannels, image_size: tuple, mask_threshold: floa
         channel_ids[slot_of[order], rank] = ids[order]
         r0 = np.rint(positions[:, 1] / dv).astype(int)[:, None, None] + np.arange(-hv, hv + 1)[None, :, None]
         c0 = np.rint(positions[:, 0] / dh).astype(int)[:, None, None] + np.arange(-hh, hh + 1)[None, None, :]
-        index = ((r0 + pad_v) * (width + 2 * pad_h) + (c0 + pad_h)).reshape(len(positions), -1)
+        inside = (r0 >= 0) & (r0 < height) & (c0 >= 0) & (c0 < width)
+        # a window's pixels outside the image read row ``height * width`` of the projection's input: zeros
+        index = np.where(inside, r0 * width + c0, height * width).reshape(len(positions), -1)
         safe = np.maximum(channel_ids, 0)  # empty slots compute a kernel that is never read
         c = [table(k, safe, safe.shape + (1, 1)) for k in ("centerh", "centerv", "orientation", "spatial_freq")]
         pair = _quadrature_pairs((c0 * dh)[:, None], (r0 * dv)[:, None], *c, env, mask_threshold, precise)
         pair = pair.reshape(*channel_ids.shape, -1)
         kernels = np.concatenate([pair.imag, pair.real], axis=1)  # (P, 2K, n): sines, then cosines
-        inside = ((r0 >= 0) & (r0 < height) & (c0 >= 0) & (c0 < width)).reshape(len(positions), 1, -1)
+        inside = inside.reshape(len(positions), 1, -1)
         patches.append(_PatchLevel(torch.as_tensor(index, device=device),
                                    torch.as_tensor(kernels, dtype=dtype, device=device),
                                    torch.as_tensor((kernels * inside).sum(2, keepdims=True),
                                                    dtype=_accumulator(dtype), device=device),
                                    torch.as_tensor(channel_ids, device=device)))
-    return dense, patches, (int(pad_v), int(pad_h))
+    return dense, patches
 
 
 class GaborPyramid:
@@ -362,8 +358,7 @@ class GaborPyramid:
         self.method, self.dtype, self.device, self.batch_size = method, dtype, torch.device(device), int(batch_size)
         self.channels = params.channels(aspect_ratio=size[1] / size[0])
         self.n_channels = len(self.channels)
-        self._dense, self._patches, self._pad = _build_bank(self.channels, size, params.mask_threshold,
-                                                            method, dtype, self.device)
+        self._dense, self._patches = _build_bank(self.channels, size, params.mask_threshold, method, dtype, self.device)
 
     @classmethod
     def from_preset(cls, name: str = "kay2008", image_size=None, device="cpu", **kwargs) -> "GaborPyramid":
@@ -437,9 +432,8 @@ class GaborPyramid:
             half = sc.shape[1] // 2
             out[:, level.channel_ids] = torch.sqrt(sc[:, :half] ** 2 + sc[:, half:] ** 2).float()
         if self._patches:
-            pad_v, pad_h = self._pad
-            padded = torch.nn.functional.pad(centred, (pad_h, pad_h, pad_v, pad_v))
-            columns = padded.reshape(lum.shape[0], -1).T.contiguous()  # (pixels, B): gathers rows
+            # (pixels + 1, B): gathers rows; the last row, zeros, is what windows see outside the image
+            columns = torch.cat([flat.T, flat.new_zeros(1, lum.shape[0])])
             for level in self._patches:
                 windows = columns.index_select(0, level.index.reshape(-1)).view(*level.index.shape, -1)
                 sc = torch.bmm(level.kernels, windows).to(mean.dtype) + level.sums * mean  # (P, 2K, B)
