@@ -13,7 +13,9 @@ errors within the run-to-run spread (13.9 / 7.2% vs 14.0 / 7.5% at 100 / 300
 labels for egomotion). Measured there (frozen BCNN, 3 runs, 100 / 300
 labels): Adam at 3e-4 kept 81% of conv2's channels alive where 1e-3 kept
 29%; 700, 1500 and 3000 iterations, and SGD with momentum, all gave
-13.9-14.7% / 7.0-7.9% error.
+13.9-14.7% / 7.0-7.9% error. At 11,000 iterations (46 min of pretraining
+alone, over the chain's 30 minutes) every label budget improved, to
+13.2 / 6.1% (docs/egomotion_mnist_11000).
 """
 from __future__ import annotations
 
