@@ -747,6 +747,7 @@ class RidgeCV:
         y_mean = _column_means(Y)
         fb = fitted_bases(X, splits, solver, self.chunk_size, **common)
         cv = cv_scores(fb.folds, Y, alphas, y_mean=y_mean, voxel_batch=self.voxel_batch, **common)
+        fb.folds.clear()  # the fold bases end with the CV: not held through the refit
         mean_scores = cv.scores.mean(0)
         choice = select_alphas(mean_scores, alphas, self.alpha_per_voxel)
         weights = refit(fb.full, Y, alphas, choice.index, y_mean=y_mean, **common)
