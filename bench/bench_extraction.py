@@ -214,7 +214,7 @@ def main() -> int:
         print(json.dumps(phase_plain(a.images, a.out, a.batch_size, a.threads)))
         return 0
 
-    from features.convnet import cpu_supports_bf16
+    from encoding.hardware import fast_path
 
     n = SIZES[a.size]
     a.work.mkdir(parents=True, exist_ok=True)
@@ -249,7 +249,7 @@ def main() -> int:
     where = (
         f"{n} images 256x256 -> 224, {a.dtype} store, batch {a.batch_size}, {a.threads} torch thread(s), best of {a.repeats} "
         f"(img/s ranges: {', '.join(f'{k} {v}' for k, v in spread.items())}), "
-        f"{os.cpu_count()} CPUs ({cpu}, load avg {os.getloadavg()[0]:.1f}), native bf16: {cpu_supports_bf16()}, random weights"
+        f"{os.cpu_count()} CPUs ({cpu}, load avg {os.getloadavg()[0]:.1f}), fast path {fast_path('cpu').describe()}, random weights"
     )
     r_text = " ".join(f"{k} {v:.6f}" for k, v in r.items())
     lines = [

@@ -70,6 +70,7 @@ def cmd_extract(a):
         dtype=a.dtype,
         seed=a.seed,
         force=a.force,
+        compute_dtype=a.compute_dtype,
     )
 
 
@@ -91,6 +92,7 @@ def cmd_fit(a):
         force=a.force,
         workers=a.workers,
         scheduler=a.scheduler,
+        voxel_batch=a.voxel_batch,
     )
 
 
@@ -134,6 +136,15 @@ def cmd_demo(a):
     from encoding.demo import run_demo
 
     run_demo(out=a.out, preset=a.preset, seed=a.seed, weights=a.weights, device=a.device, force=a.force)
+
+
+def cmd_info(a):
+    import json
+
+    from encoding.info import collect, format_info
+
+    info = collect(a.device)
+    print(json.dumps(info, indent=1) if a.json else format_info(info))
 
 
 def cmd_egomotion(a):
@@ -181,8 +192,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--layers", type=_csv, default=None, help="layer names, or node names for other torchvision models")
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--device", default="cpu")
-    p.add_argument("--fast", action="store_true", help="channels_last + bf16 autocast (accuracy loss is measured and recorded)")
-    p.add_argument("--dtype", default="float32", choices=["float32", "float16"])
+    p.add_argument("--fast", action="store_true",
+                   help="the device's native fast path: bf16 autocast where the CPU runs bf16 in hardware, "
+                        "else channels_last float32 (agreement with fp32 is measured and recorded; see `p2v info`)")
+    p.add_argument("--compute-dtype", default=None, choices=["float32", "bfloat16", "float16"],
+                   help="force the fast path's compute dtype, native or not (implies --fast)")
+    p.add_argument("--dtype", default="float32", choices=["float32", "float16"], help="dtype of the stored features")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, type=Path)
     _add_common(p)
@@ -201,6 +216,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, type=Path)
     _add_dask(p)
+    p.add_argument("--voxel-batch", metavar="N", type=int, default=None,
+                   help="voxels per Dask task, and per matrix product in one process (default: the voxels spread "
+                        "over the workers on Dask, all at once here); fits with the same N agree to the last bit")
     _add_common(p)
     p.set_defaults(func=cmd_fit)
 
@@ -239,6 +257,11 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(p)
     p.set_defaults(func=cmd_tuning)
 
+    p = sub.add_parser("info", help="versions, CPU and devices, and the fast path each stage takes here (for bug reports)")
+    p.add_argument("--device", default="cpu", help="the device whose fast paths to report (default: cpu)")
+    p.add_argument("--json", action="store_true", help="print JSON instead of text")
+    p.set_defaults(func=cmd_info)
+
     p = sub.add_parser("demo", help="the whole analysis on a synthetic study, end to end")
     p.add_argument("--out", required=True, type=Path)
     p.add_argument("--preset", default="small", choices=["paper", "small", "tiny"])
@@ -265,6 +288,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        if getattr(args, "device", None) is not None:  # a missing GPU is one line, before any work
+            from encoding.hardware import resolve_device
+
+            resolve_device(args.device)
         result = args.func(args)
     except InputError as exc:
         print(f"p2v {args.command}: error: {exc}", file=sys.stderr)

@@ -112,6 +112,7 @@ class VoxelBatch:
     study: str
     voxels: np.ndarray  # (V_batch,) int, indices into the study's voxels
     start: int
+    n_voxels: int  # voxels of the whole fit: the ridge orders its sums by it, not by the batch
 
 
 @dataclass
@@ -218,8 +219,9 @@ def cv_batch(bases: SpaceBases, batch: VoxelBatch, alphas: np.ndarray) -> BatchS
 
     start = time.perf_counter()
     Y = _responses(batch.study, "train", batch.voxels)
-    cv = cv_scores(bases.folds, Y, alphas, y_mean=_column_means(Y), device=bases.device, dtype=bases.dtype,
-                   progress=False)
+    # the whole batch in one product, as RidgeCV does with voxel_batch set to this batch's size
+    cv = cv_scores(bases.folds, Y, alphas, y_mean=_column_means(Y), voxel_batch=len(batch.voxels),
+                   n_targets=batch.n_voxels, device=bases.device, dtype=bases.dtype, progress=False)
     return BatchScores(batch.start, cv.scores.mean(0), time.perf_counter() - start)
 
 
@@ -244,7 +246,8 @@ def refit_batch(bases: SpaceBases, batch: VoxelBatch, scores: BatchScores, alpha
         index = np.full(V, int(shared_index))
     Y = _responses(batch.study, "train", batch.voxels)
     y_mean = _column_means(Y)
-    weights = refit(bases.full, Y, alphas, index, y_mean=y_mean, device=bases.device, dtype=bases.dtype)
+    weights = refit(bases.full, Y, alphas, index, shared=shared_index is not None, y_mean=y_mean,
+                    voxel_batch=len(batch.voxels), n_targets=batch.n_voxels, device=bases.device, dtype=bases.dtype)
     intercept = y_mean - bases.offset.cpu().double().numpy() @ weights
     W = torch.from_numpy(weights).to(device=bases.device, dtype=bases.dtype)
     pred = (bases.test_left @ W).cpu().numpy()
@@ -337,7 +340,7 @@ def fit_spaces(
     n_test = int(np.load(Path(study) / "responses_test.npy", mmap_mode="r").shape[1])
     grid = default_alphas() if alphas is None else np.asarray(alphas, dtype=np.float64)
     size = int(voxel_batch or default_voxel_batch(len(voxels), n_workers(client)))
-    batches = [VoxelBatch(study, voxels[s: s + size], s) for s in range(0, len(voxels), size)]
+    batches = [VoxelBatch(study, voxels[s: s + size], s, len(voxels)) for s in range(0, len(voxels), size)]
     token = uuid.uuid4().hex[:8]
     extra = {"resources": dict(resources)} if resources else {}
     held: dict[str, list] = {}  # space -> its futures, released once the space is done

@@ -60,13 +60,16 @@ def fit_space(
     cv: int = 5,
     alpha_per_voxel: bool = False,
     device: str = "cpu",
+    voxel_batch: int | None = None,
 ) -> SpaceFit:
     """Ridge from one feature space to every voxel; CV on training, accuracy on test.
 
-    ``Y_train`` and ``Y_test`` are repeat-averaged responses, (N, V).
+    ``Y_train`` and ``Y_test`` are repeat-averaged responses, (N, V);
+    ``voxel_batch`` as in :class:`RidgeCV`.
     """
     start = time.perf_counter()
-    ridge = RidgeCV(alphas=alphas, cv=cv, alpha_per_voxel=alpha_per_voxel, device=device).fit(X_train, Y_train)
+    ridge = RidgeCV(alphas=alphas, cv=cv, alpha_per_voxel=alpha_per_voxel, device=device, voxel_batch=voxel_batch)
+    ridge.fit(X_train, Y_train)
     test_r = pearson_r(ridge.predict(X_test), Y_test)
     return SpaceFit(
         name=name,
@@ -116,6 +119,7 @@ def fit_candidate_spaces(
     p_threshold: float = 1e-3,
     device: str = "cpu",
     progress: Callable[[str], None] | None = None,
+    voxel_batch: int | None = None,
 ) -> ModelFit:
     """Fit every candidate space and select the best per voxel.
 
@@ -127,5 +131,6 @@ def fit_candidate_spaces(
         if progress is not None:
             progress(name)
         X_train, X_test = load()
-        per_space[name] = fit_space(name, X_train, X_test, Y_train, Y_test, alphas, cv, alpha_per_voxel, device)
+        per_space[name] = fit_space(name, X_train, X_test, Y_train, Y_test, alphas, cv, alpha_per_voxel, device,
+                                    voxel_batch)
     return select_best_space(per_space, n_test=Y_test.shape[0], p_threshold=p_threshold)

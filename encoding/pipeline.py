@@ -83,19 +83,23 @@ def fit_study(
     client=None,
     workers: int | None = None,
     scheduler: str | None = None,
+    voxel_batch: int | None = None,
 ) -> Path:
     """Run the protocol and write the fit directory ``out``; return its path.
 
     The per-space ridge runs in this process, or on Dask when one of ``client``
     (a ``distributed.Client``), ``scheduler`` (its address) or ``workers`` (a
     LocalCluster of that many processes) is given (:mod:`encoding.distributed`);
-    the fit directory is the same.
+    the fit directory is the same, to the last bit with the same ``voxel_batch``
+    (voxels per task on Dask, per matrix product here; see :class:`RidgeCV`).
     """
     t0 = time.perf_counter()
     say = print if verbose else (lambda *a, **k: None)
     out = Path(out)
     if out.exists() and not force:
         raise InputError("already exists; pass --force to overwrite", out)
+    if voxel_batch is not None and voxel_batch < 1:
+        raise InputError(f"--voxel-batch must be at least 1, got {voxel_batch}")
     study_obj = load_study(study)
     stores, owner = _open_stores([Path(p) for p in feature_stores], study_obj)
     candidates = [s for store in stores for s in store.spaces]
@@ -153,12 +157,12 @@ def fit_study(
             say(f"  fitting {', '.join(candidates)} on Dask ({dask.scheduler.address})")
             model = fit_spaces(dask, study_obj.path, {s: owner[s].path for s in candidates}, fitted, alphas=alphas,
                                cv=cv, alpha_per_voxel=alpha_per_voxel, p_threshold=p_threshold, device=device,
-                               progress=None if verbose else False)
+                               voxel_batch=voxel_batch, progress=None if verbose else False)
     else:
         model = fit_candidate_spaces(
             {s: loader(s) for s in candidates}, Y_train, Y_test, alphas=alphas, cv=cv,
             alpha_per_voxel=alpha_per_voxel, p_threshold=p_threshold, device=device,
-            progress=lambda s: say(f"  fitting {s} ({owner[s].load(s).shape[1]} features)"),
+            progress=lambda s: say(f"  fitting {s} ({owner[s].load(s).shape[1]} features)"), voxel_batch=voxel_batch,
         )
     seconds_fit = time.perf_counter() - t_fit
 
@@ -173,6 +177,7 @@ def fit_study(
                     "weights": s.manifest.get("weights"), "spaces": list(s.spaces)} for s in stores],
         "alphas": {s: _jsonable(f.alpha) for s, f in model.per_space.items()},
         "alpha_per_voxel": alpha_per_voxel,
+        "voxel_batch": voxel_batch,
         "alpha_grid": None if alphas is None else [float(a) for a in alphas],
         "solver": {s: f.solver for s, f in model.per_space.items()},
         "cv": cv,

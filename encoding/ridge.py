@@ -529,7 +529,7 @@ class CVScores:
     components: list[int]
 
 
-def cv_scores(bases: Sequence[SpectralBasis], Y, alphas, *, y_mean=None, voxel_batch=None,
+def cv_scores(bases: Sequence[SpectralBasis], Y, alphas, *, y_mean=None, voxel_batch=None, n_targets=None,
               device="cpu", dtype=torch.float32, progress=None) -> CVScores:
     """Pearson r on each fold's held-out rows, for every alpha and voxel.
 
@@ -543,6 +543,10 @@ def cv_scores(bases: Sequence[SpectralBasis], Y, alphas, *, y_mean=None, voxel_b
     y_mean : ndarray of shape (V,), optional
         Training mean of ``Y``, subtracted first so that no fold sees large
         offsets (mathematically the fold centring already removes them).
+    n_targets : int, optional
+        Voxels of the whole fit when ``Y`` is one batch of it (default ``V``):
+        the form of the alpha components is chosen for the fit, so that every
+        voxel's sums are the same whichever batch it is scored in.
 
     Returns
     -------
@@ -553,7 +557,7 @@ def cv_scores(bases: Sequence[SpectralBasis], Y, alphas, *, y_mean=None, voxel_b
     np_dtype = np.float64 if dtype == torch.float64 else np.float32
     y_mean = np.zeros(V, dtype=np_dtype) if y_mean is None else np.asarray(y_mean).astype(np_dtype)
     scores = np.zeros((len(bases), A, V))
-    comps = [alpha_components(basis, alphas, V) for basis in bases]
+    comps = [alpha_components(basis, alphas, n_targets or V) for basis in bases]
     # pp[a] = sum_kl c_ak c_al gram_kl: one product with the (K K, A) outer products
     coef_pairs = [(c.coef[:, :, None] * c.coef[:, None, :]).reshape(A, -1).T.contiguous() for c in comps]
     rows = [(_runs(b.train), _runs(b.test)) for b in bases]
@@ -609,9 +613,14 @@ def select_alphas(mean_scores: np.ndarray, alphas, per_voxel: bool) -> AlphaChoi
     return AlphaChoice(index, np.asarray(alphas, dtype=np.float64)[index], mean_scores[index, np.arange(V)])
 
 
-def refit(basis: SpectralBasis, Y, alphas, alpha_index, *, y_mean=None, voxel_batch=4096,
-          device="cpu", dtype=torch.float32, progress=None) -> np.ndarray:
+def refit(basis: SpectralBasis, Y, alphas, alpha_index, *, shared: bool, y_mean=None, voxel_batch=4096,
+          n_targets=None, device="cpu", dtype=torch.float32, progress=None) -> np.ndarray:
     """Weights on all training rows, voxel ``v`` at ``alphas[alpha_index[v]]``.
+
+    ``shared`` says that one alpha serves every voxel of the fit, and
+    ``n_targets`` how many voxels the fit has when ``Y`` is one batch of it
+    (default ``V``): with both, the order of the sums depends on the fit, not on
+    the batch, so a fit split over workers computes what one process does.
 
     Returns the dual coefficients (n, V) for a :func:`dual_bases` refit basis, the weights of
     the z-scored features (p, V) for a :func:`primal_bases` one.
@@ -626,7 +635,8 @@ def refit(basis: SpectralBasis, Y, alphas, alpha_index, *, y_mean=None, voxel_ba
     # One alpha for all voxels: forming the (m, n_train) solution operator once
     # halves the work when there are more voxels than rows
     single = None
-    if np.all(alpha_index == alpha_index[0]) and m * r * n_train + m * n_train * V < r * (n_train + m) * V:
+    n_targets = n_targets or V
+    if shared and m * r * n_train + m * n_train * n_targets < r * (n_train + m) * n_targets:
         single = (basis.expand * d[:, alpha_index[0]]) @ basis.project
     for batch in _bar(_voxel_batches(V, voxel_batch), progress, desc="ridge refit"):
         Yb = _columns(Y, batch, device, dtype)
@@ -697,7 +707,10 @@ class RidgeCV:
     chunk_size : int or None, default 8192
         Feature columns read and z-scored at a time (None: all at once).
     voxel_batch : int or None
-        Voxels per batch of CV predictions (None: about 32 MiB of predictions).
+        Voxels per batch of CV predictions, refit and prediction (None: about
+        32 MiB of CV predictions, 4,096 voxels per refit, 8,192 per prediction).
+        The matrix products of a batch depend on its width, so two fits agree to
+        the last bit only with the same batches (a Dask fit gives its batch size).
     progress : bool or None
         Show tqdm progress bars (None: only on a terminal).
 
@@ -750,7 +763,8 @@ class RidgeCV:
         fb.folds.clear()  # the fold bases end with the CV: not held through the refit
         mean_scores = cv.scores.mean(0)
         choice = select_alphas(mean_scores, alphas, self.alpha_per_voxel)
-        weights = refit(fb.full, Y, alphas, choice.index, y_mean=y_mean, **common)
+        weights = refit(fb.full, Y, alphas, choice.index, shared=not self.alpha_per_voxel, y_mean=y_mean,
+                        voxel_batch=self.voxel_batch or 4096, **common)
 
         self.alphas_ = alphas
         self.cv_splits_ = splits
@@ -796,7 +810,7 @@ class RidgeCV:
         if not torch.isfinite(left).all():
             raise ValueError("X has non-finite values")
         out = np.empty((X.shape[0], weights.shape[1]), dtype=weights.dtype)
-        for batch in _voxel_batches(weights.shape[1], 8192):
+        for batch in _voxel_batches(weights.shape[1], self.voxel_batch or 8192):
             out[:, batch] = (left @ _to_torch(weights[:, batch], device, dtype)).cpu().numpy()
         return out
 

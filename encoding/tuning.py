@@ -321,7 +321,8 @@ def rebuild_source(store, spaces: list[str], device: str, image_size: int, label
     source = ConvNetSource(extractor, fast=bool(m.get("fast")))
     source.use_fast = bool((m.get("fast_path") or {}).get("used", False))
     return StreamSource(store.path, model, spaces, n_features, source, f16,
-                        f"{model} ({describe_weights(info)}){', fast path' if source.use_fast else ''}")
+                        f"{model} ({describe_weights(info)})"
+                        f"{', fast path ' + extractor.fast_plan.describe() if source.use_fast else ''}")
 
 
 def check_reproduces(stream: StreamSource, store, images: np.ndarray, device: str) -> float:

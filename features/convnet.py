@@ -36,6 +36,7 @@ import torch
 from torch import nn
 
 from encoding.errors import InputError
+from encoding.hardware import fast_path, resolve_device
 
 from .caffenet import CAFFENET_LAYERS, CaffeNet
 from .caffenet import INPUT_SIZE as CAFFENET_INPUT_SIZE
@@ -99,29 +100,6 @@ class Preprocessing:
         mean = torch.tensor(self.mean, dtype=torch.float32, device=x.device).view(1, 3, 1, 1)
         std = torch.tensor(self.std, dtype=torch.float32, device=x.device).view(1, 3, 1, 1)
         return x.sub_(mean).div_(std)
-
-
-def cpu_supports_bf16() -> bool:
-    """Whether oneDNN runs bfloat16 natively on this CPU (AVX512-BF16 / AMX)."""
-    try:
-        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
-    except (AttributeError, RuntimeError):
-        return False
-
-
-def _fast_plan(device: torch.device) -> dict:
-    """How ``fast=True`` runs on ``device``: lower-precision dtype (or None) and why."""
-    if device.type == "cuda":
-        # float16 keeps 3 more mantissa bits than bfloat16; the agreement check guards range.
-        return {"dtype": "float16", "channels_last": True, "autocast": "cuda", "note": None}
-    if device.type == "cpu" and cpu_supports_bf16():
-        return {"dtype": "bfloat16", "channels_last": True, "autocast": "cpu", "note": None}
-    return {
-        "dtype": None,
-        "channels_last": True,
-        "autocast": None,
-        "note": f"no native bfloat16 on {device.type}: fast path is channels_last float32 only",
-    }
 
 
 def state_dict_sha256(state: Mapping[str, torch.Tensor], keys: list[str] | None = None) -> str:
@@ -354,6 +332,7 @@ class LayeredConvNet:
         input_size: int,
         weights_info: dict,
         device: torch.device,
+        compute_dtype: str | None = None,
     ):
         from torchvision.models.feature_extraction import create_feature_extractor
 
@@ -364,7 +343,7 @@ class LayeredConvNet:
         self.preprocessing = Preprocessing(self.input_size)
         self.weights_info = dict(weights_info)
         self.device = device
-        self.fast_plan = _fast_plan(device)
+        self.fast_plan = fast_path(device, fast=True, dtype=compute_dtype)
         self._net = net.eval().to(device)
         self._graph = _no_inplace(create_feature_extractor(self._net, {n: k for k, n in nodes.items()})).eval()
         self._fast_graph = None
@@ -382,16 +361,18 @@ class LayeredConvNet:
         """A channels_last copy in the fast dtype, built once (the fp32 graph stays exact)."""
         if self._fast_graph is None:
             memo = {}
-            if self.fast_plan["dtype"] is not None:
+            if self.fast_plan.reduced:
                 # Cast once: under autocast alone every batch recasts all weights
                 # (fc6 alone is 38M), measured at half the fast path's speed. The
                 # memo makes deepcopy take the cast tensors instead of copying fp32 ones.
-                dtype = getattr(torch, self.fast_plan["dtype"])
+                dtype = self.fast_plan.torch_dtype
                 for t in list(self._net.parameters()) + list(self._net.buffers()):
                     if t.is_floating_point():
                         cast = t.detach().to(dtype)
                         memo[id(t)] = nn.Parameter(cast, requires_grad=False) if isinstance(t, nn.Parameter) else cast
-            net = copy.deepcopy(self._net, memo).to(memory_format=torch.channels_last)
+            net = copy.deepcopy(self._net, memo)
+            if self.fast_plan.channels_last:
+                net = net.to(memory_format=torch.channels_last)
             from torchvision.models.feature_extraction import create_feature_extractor
 
             graph = create_feature_extractor(net, {n: k for k, n in self.nodes.items()})
@@ -404,13 +385,14 @@ class LayeredConvNet:
         with torch.inference_mode():
             if not fast:
                 return self._graph(x)
-            x = x.contiguous(memory_format=torch.channels_last)
-            dtype = self.fast_plan["dtype"]
-            if dtype is None:
+            if self.fast_plan.channels_last:
+                x = x.contiguous(memory_format=torch.channels_last)
+            if not self.fast_plan.reduced:
                 return self._fast()(x)
             # autocast keeps the ops it deems precision-sensitive in float32.
-            with torch.autocast(self.device.type, dtype=getattr(torch, dtype)):
-                return self._fast()(x.to(getattr(torch, dtype)))
+            dtype = self.fast_plan.torch_dtype
+            with torch.autocast(self.device.type, dtype=dtype):
+                return self._fast()(x.to(dtype))
 
     def extract_into(self, images, out: Mapping[str, torch.Tensor], fast: bool = False) -> None:
         """Write each layer into ``out[layer]`` ((B, p) tensors, any dtype/device, e.g. a memmap).
@@ -443,6 +425,7 @@ def load_convnet(
     layers: list[str] | None = None,
     device: str | torch.device = "cpu",
     input_size: int | None = None,
+    compute_dtype: str | None = None,
 ) -> LayeredConvNet:
     """Build ``model`` with ``weights`` and return a :class:`LayeredConvNet`.
 
@@ -461,6 +444,9 @@ def load_convnet(
     device : str or torch.device
     input_size : int, optional
         Override the network's input size (224 alexnet, 227 caffenet).
+    compute_dtype : {"bfloat16", "float16", "float32"}, optional
+        Force the dtype of the fast path (``net(images, fast=True)``); by default
+        :func:`encoding.hardware.fast_path` picks it from what ``device`` runs natively.
 
     Raises
     ------
@@ -470,9 +456,7 @@ def load_convnet(
     """
     from torchvision.models.feature_extraction import get_graph_node_names
 
-    device = torch.device(device)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise InputError(f"device {device} is not available (no CUDA)")
+    device = resolve_device(device)
     # Layers and weights files are checked against a skeleton on the meta device
     # (no memory, no init), so that wrong input is refused at once.
     with torch.device("meta"):
@@ -495,7 +479,7 @@ def load_convnet(
         info.update(kind="imagenet", name=name)
     else:
         net, info = _load_state_file(skeleton, model, Path(weights_str), list(nodes.values()))
-    return LayeredConvNet(model, net, nodes, input_size or size, info, device)
+    return LayeredConvNet(model, net, nodes, input_size or size, info, device, compute_dtype)
 
 
 def fast_path_agreement(extractor: LayeredConvNet, images, batch_size: int = 16) -> dict[str, float]:

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import datetime
 import hashlib
-import inspect
 import resource
 from pathlib import Path
 from typing import Callable, Iterator, Sequence
@@ -20,6 +19,7 @@ import numpy as np
 import torch
 
 from encoding.errors import InputError
+from encoding.hardware import gabor_fast_path
 
 from .convnet import FAST_PATH_MIN_R, LayeredConvNet, fast_path_agreement, load_convnet
 from .store import DTYPES, FeatureStore, StoreWriter, check_existing, fingerprint
@@ -93,12 +93,12 @@ class ConvNetSource(FeatureSource):
         worst = min(r.values())
         self.use_fast = bool(worst >= FAST_PATH_MIN_R)  # NaN (overflow) fails too
         plan = self.extractor.fast_plan
-        info = {**plan, "r": r, "min_r": worst, "threshold": FAST_PATH_MIN_R, "images": int(len(picks)), "used": self.use_fast}
+        info = {**plan.to_dict(), "r": r, "min_r": worst, "threshold": FAST_PATH_MIN_R, "images": int(len(picks)),
+                "used": self.use_fast}
         lines = ", ".join(f"{k} {v:.6f}" for k, v in r.items())
-        print(f"fast path ({plan['dtype'] or 'float32'}, channels_last) vs fp32, Pearson r on {len(picks)} images: {lines}")
-        if plan["note"]:
-            print(f"note: {plan['note']}")
-            self.notes.append(plan["note"])
+        print(f"fast path {plan.describe()} vs plain fp32, Pearson r on {len(picks)} images: {lines}")
+        if not plan.reduced:
+            self.notes.append(f"fast path ran in float32: {plan.reason}")
         if not self.use_fast:
             msg = f"fast path r {worst:.6f} < {FAST_PATH_MIN_R}: extracting in fp32 instead"
             print(f"WARNING: {msg}")
@@ -110,20 +110,25 @@ class ConvNetSource(FeatureSource):
 
 
 class GaborSource(FeatureSource):
-    """One space, ``gabor``: the Kay et al. (2008) pyramid of :mod:`features.gabor`."""
+    """One space, ``gabor``: the Kay et al. (2008) pyramid of :mod:`features.gabor`.
 
-    def __init__(self, image_size: int, device: str = "cpu"):
+    With ``fast=True`` the projection runs in bfloat16 where the device has it
+    natively (:func:`encoding.hardware.fast_path`; per-channel r >= 0.995 with
+    float32, bench/bench_gabor.py), in float32 otherwise, and says which.
+    """
+
+    def __init__(self, image_size: int, device: str = "cpu", fast: bool = False, compute_dtype: str | None = None):
         from features.gabor import GaborPyramid
 
-        kwargs = {"image_size": image_size}
-        if "device" in inspect.signature(GaborPyramid.from_preset).parameters:
-            kwargs["device"] = device
-        self.pyramid = GaborPyramid.from_preset("kay2008", **kwargs)
-        # our own bar counts the batches; the pyramid's would nest inside it
-        self._call_kwargs = {"progress": False} if "progress" in inspect.signature(self.pyramid.__call__).parameters else {}
+        self.precision = gabor_fast_path(device, fast, compute_dtype)
+        self.notes = []
+        if fast or compute_dtype:
+            self.notes.append(f"Gabor fast path: {self.precision.describe()}")
+        dtype = self.precision.torch_dtype
+        self.pyramid = GaborPyramid.from_preset("kay2008", image_size=image_size, device=device, dtype=dtype)
         self.model = "gabor"
         self.spaces = {"gabor": (int(self.pyramid.n_channels),)}
-        self.notes = []
+        self.fast = bool(fast or compute_dtype)
 
     def fingerprint(self) -> dict:
         return {
@@ -132,11 +137,12 @@ class GaborSource(FeatureSource):
             "nodes": None,
             "weights": {"kind": "none"},
             "preprocessing": self.pyramid.config(),
-            "fast": False,
+            "fast": self.fast,
         }
 
     def compute(self, batch: np.ndarray, out: dict[str, torch.Tensor]) -> None:
-        values = torch.as_tensor(self.pyramid(batch, **self._call_kwargs))
+        # our own bar counts the batches; the pyramid's would nest inside it
+        values = torch.as_tensor(self.pyramid(batch, progress=False)).float()
         out["gabor"].copy_(values.reshape(len(batch), -1))
 
 
@@ -148,6 +154,7 @@ def make_source(
     device: str = "cpu",
     fast: bool = False,
     image_size: int | None = None,
+    compute_dtype: str | None = None,
 ) -> FeatureSource:
     """The source for ``model``: gabor, or a ConvNet (alexnet, caffenet, any torchvision model)."""
     if model == "categories":
@@ -155,11 +162,9 @@ def make_source(
     if model == "gabor":
         if image_size is None:
             raise InputError("gabor needs the image size")
-        source = GaborSource(image_size, device=device)
-        if fast:
-            source.notes.append("--fast applies to ConvNets only; the Gabor pyramid ran as usual")
-        return source
-    return ConvNetSource(load_convnet(model, weights=weights, seed=seed, layers=layers, device=device), fast=fast)
+        return GaborSource(image_size, device=device, fast=fast, compute_dtype=compute_dtype)
+    net = load_convnet(model, weights=weights, seed=seed, layers=layers, device=device, compute_dtype=compute_dtype)
+    return ConvNetSource(net, fast=fast or compute_dtype is not None)
 
 
 def _row(parts: Sequence[np.ndarray], i: int) -> np.ndarray:
@@ -355,6 +360,7 @@ def extract_study(
     force: bool = False,
     checkpoint_seconds: float = 2.0,
     on_checkpoint: Callable[[int], None] | None = None,
+    compute_dtype: str | None = None,
 ) -> FeatureStore:
     """``p2v extract``: the images of a study -> a feature store at ``out``.
 
@@ -371,7 +377,8 @@ def extract_study(
     extra = {"study": {"name": study.name, "path": str(Path(study.path).resolve()) if study.path else None}}
     if model == "categories":
         return _extract_categories(study, out, dtype=dtype, force=force, extra=extra)
-    source = make_source(model, weights, seed, layers, device, fast, image_size=int(study.stimuli_train.shape[1]))
+    source = make_source(model, weights, seed, layers, device, fast, image_size=int(study.stimuli_train.shape[1]),
+                         compute_dtype=compute_dtype)
     return extract_images(
         (study.stimuli_train, study.stimuli_test),
         source,

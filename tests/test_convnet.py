@@ -15,8 +15,9 @@ import torch.nn.functional as F
 import torchvision
 
 from encoding.errors import InputError
+from encoding.hardware import fast_path
 from features.caffenet import CAFFENET_LAYERS, CaffeNet
-from features.convnet import ALEXNET_LAYERS, cpu_supports_bf16, fast_path_agreement, load_convnet, state_dict_sha256
+from features.convnet import ALEXNET_LAYERS, fast_path_agreement, load_convnet, state_dict_sha256
 
 MEAN = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
 STD = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
@@ -137,8 +138,8 @@ def test_fast_path_agrees_with_fp32(name, alexnet, caffenet, images):
     # the pooled r of one layer, computed independently on the first batch
     r_fc7 = np.corrcoef(fast["fc7"].ravel(), exact["fc7"].ravel())[0, 1]
     assert abs(r_fc7 - r["fc7"]) < 1e-4 and r_fc7 >= 0.999
-    if cpu_supports_bf16():
-        assert net.fast_plan["dtype"] == "bfloat16"
+    assert net.fast_plan == fast_path("cpu")  # the one rule of encoding.hardware, asked once
+    if net.fast_plan.reduced:
         assert not torch.equal(fast["conv5"], exact["conv5"])  # a lower-precision path really ran
 
 

@@ -5,18 +5,17 @@ import contextlib
 import json
 import shutil
 
+import distributed  # the test extra has it: missing, this module fails rather than skips
 import numpy as np
 import pytest
 
-distributed = pytest.importorskip("distributed")
-
-from encoding.cli import main  # noqa: E402
-from encoding.distributed import default_voxel_batch, fit_spaces  # noqa: E402
-from encoding.errors import InputError  # noqa: E402
-from encoding.model import fit_candidate_spaces  # noqa: E402
-from encoding.pipeline import fit_study  # noqa: E402
-from encoding.study import load_study  # noqa: E402
-from encoding.tsv import read_tsv  # noqa: E402
+from encoding.cli import main
+from encoding.distributed import default_voxel_batch, fit_spaces
+from encoding.errors import InputError
+from encoding.model import fit_candidate_spaces
+from encoding.pipeline import fit_study
+from encoding.study import load_study
+from encoding.tsv import read_tsv
 
 SPACES = ["conv5", "fc6", "fc7", "gabor", "categories"]
 
@@ -43,15 +42,15 @@ def one_torch_thread():
 
 
 def assert_same_fit(reference, candidate):
-    """voxels.tsv of two fit directories: identical except float columns, which agree within 1e-6."""
+    """voxels.tsv of two fit directories with the same voxel batches: identical, every column.
+
+    With the same batches both engines compute the same sums in the same order
+    (RidgeCV's voxel_batch; one torch thread in both), so no tolerance is needed.
+    """
     a, b = read_tsv(reference / "voxels.tsv"), read_tsv(candidate / "voxels.tsv")
     assert list(a) == list(b)
     for column in a:
-        if a[column].dtype.kind == "f" and column != "alpha":
-            np.testing.assert_array_equal(np.isnan(a[column]), np.isnan(b[column]), err_msg=column)
-            np.testing.assert_allclose(b[column], a[column], rtol=0, atol=1e-6, equal_nan=True, err_msg=column)
-        else:  # voxel, roi, flags, best_space, note, and the chosen alpha: exactly equal
-            np.testing.assert_array_equal(b[column], a[column], err_msg=column)
+        np.testing.assert_array_equal(b[column], a[column], err_msg=column)
     meta_a, meta_b = (json.loads((d / "fit.json").read_text()) for d in (reference, candidate))
     assert meta_b["alphas"] == meta_a["alphas"] and meta_b["solver"] == meta_a["solver"]
     return meta_a, meta_b
@@ -59,9 +58,10 @@ def assert_same_fit(reference, candidate):
 
 def test_dask_fit_directory_equals_single_process(tiny_job, client, tmp_path):
     stores = [tiny_job.alexnet, tiny_job.gabor, tiny_job.categories]
+    batch = 64  # two ragged tasks per space on the tiny study's fitted voxels
     with one_torch_thread():
-        fit_study(tiny_job.study, stores, tmp_path / "single", spaces=SPACES, verbose=False)
-    fit_study(tiny_job.study, stores, tmp_path / "dask", spaces=SPACES, verbose=False, client=client)
+        fit_study(tiny_job.study, stores, tmp_path / "single", spaces=SPACES, verbose=False, voxel_batch=batch)
+    fit_study(tiny_job.study, stores, tmp_path / "dask", spaces=SPACES, verbose=False, client=client, voxel_batch=batch)
     single, dask = assert_same_fit(tmp_path / "single", tmp_path / "dask")
     assert single["engine"] == "single-process" and dask["engine"] == "dask"
     # both solvers are exercised: 19 categories < 240 images (primal), conv5 (dual)
@@ -86,8 +86,9 @@ def test_ragged_voxel_batches_choose_the_alphas_of_one_process(tiny_job, client,
 
     Y_train = np.asarray(study.responses_train[:, :, fitted], dtype=np.float32).mean(0)
     Y_test = np.asarray(study.responses_test[:, :, fitted], dtype=np.float32).mean(0)
-    with one_torch_thread():
-        reference = fit_candidate_spaces({s: loader(s) for s in owner}, Y_train, Y_test, alpha_per_voxel=per_voxel)
+    with one_torch_thread():  # the same 17-voxel products in one process: the same sums in the same order
+        reference = fit_candidate_spaces({s: loader(s) for s in owner}, Y_train, Y_test, alpha_per_voxel=per_voxel,
+                                         voxel_batch=17)
     model = fit_spaces(client, tiny_job.study, owner, fitted, alpha_per_voxel=per_voxel, voxel_batch=17,
                        progress=False)
     for space in owner:
@@ -97,15 +98,15 @@ def test_ragged_voxel_batches_choose_the_alphas_of_one_process(tiny_job, client,
             np.testing.assert_array_equal(got.alpha, ref.alpha)
         else:
             assert isinstance(got.alpha, float) and got.alpha == ref.alpha
-        np.testing.assert_allclose(got.cv_r, ref.cv_r, rtol=0, atol=1e-6)
-        np.testing.assert_allclose(got.test_r, ref.test_r, rtol=0, atol=1e-6)
+        np.testing.assert_array_equal(got.cv_r, ref.cv_r)
+        np.testing.assert_array_equal(got.test_r, ref.test_r)
         assert got.solver == ref.solver and got.n_features == ref.n_features
     np.testing.assert_array_equal(model.best_space, reference.best_space)
     np.testing.assert_array_equal(model.significant, reference.significant)
 
 
 def test_cli_fit_on_a_scheduler(tiny_job, client, tmp_path):
-    args = ["fit", "--study", str(tiny_job.study), "--features", str(tiny_job.categories)]
+    args = ["fit", "--study", str(tiny_job.study), "--features", str(tiny_job.categories), "--voxel-batch", "50"]
     with one_torch_thread():
         assert main(args + ["--out", str(tmp_path / "single")]) == 0
     assert main(args + ["--scheduler", client.scheduler.address, "--out", str(tmp_path / "dask")]) == 0

@@ -148,8 +148,9 @@ def test_categories_need_categories_tsv(tmp_path):
 
 
 def test_categories_space(study_dir, tmp_path):
-    categories = pytest.importorskip("features.categories", reason="features/categories.py is not written yet")
-    result = categories.category_features(load_study(study_dir))
+    from features.categories import category_features
+
+    result = category_features(load_study(study_dir))
     names, values = result.names, result.features
     store = extract_study(study_dir, "categories", tmp_path / "F")
     assert store.spaces == ["categories"] and store.shape("categories") == (len(names),)
@@ -157,12 +158,17 @@ def test_categories_space(study_dir, tmp_path):
 
 
 def test_gabor_space(study_dir, tmp_path):
-    gabor = pytest.importorskip("features.gabor", reason="features/gabor.py is not written yet")
+    from features.gabor import GaborPyramid
+
     store = extract_study(study_dir, "gabor", tmp_path / "F")
-    pyramid = gabor.GaborPyramid.from_preset("kay2008", image_size=64)
+    pyramid = GaborPyramid.from_preset("kay2008", image_size=64)
     assert store.spaces == ["gabor"] and store.shape("gabor") == (pyramid.n_channels,)
     study = load_study(study_dir)
-    np.testing.assert_allclose(store.load("gabor")[:4], torch.as_tensor(pyramid(study.stimuli_train)).numpy(), rtol=1e-6)
+    # The store's one batch of all six images: the same products, so the same bits
+    # (a batch of other images rounds differently, by up to ~4e-6 relative on AVX2).
+    images = np.concatenate([study.stimuli_train, study.stimuli_test])
+    assert len(images) <= 32  # extract_study's default batch holds them all
+    np.testing.assert_array_equal(store.load("gabor"), pyramid(images, progress=False).numpy())
 
 
 CHILD = textwrap.dedent(

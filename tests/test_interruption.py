@@ -5,34 +5,72 @@ import os
 import signal
 import subprocess
 import sys
-import time
+import textwrap
 
 import numpy as np
+import pytest
 
 from encoding.tsv import read_tsv
 
 P2V = [sys.executable, "-m", "encoding.cli"]
 
 
-def test_killed_fit_leaves_no_fit_directory(tiny_job, tmp_path):
+# Runs `p2v fit` with a pause at one point of writing the fit directory, announced on stdout.
+PAUSED_FIT = textwrap.dedent(
+    """
+    import os, sys, time
+    import encoding.atomic, encoding.pipeline
+    from encoding.cli import main
+
+    where = sys.argv[1]
+
+    def pause(what):
+        print("PAUSED", what, flush=True)
+        time.sleep(120)  # killed here
+
+    if where == "inside":  # voxels.tsv is written, fit.json not yet
+        write_tsv = encoding.pipeline.write_tsv
+
+        def write_then_pause(path, table):
+            write_tsv(path, table)
+            pause(path)
+
+        encoding.pipeline.write_tsv = write_then_pause
+    else:  # every file is written; the rename that publishes them has not run
+        replace = os.replace
+
+        def pause_then_replace(src, dst):
+            pause(dst)
+            replace(src, dst)
+
+        encoding.atomic.os.replace = pause_then_replace
+    sys.exit(main(sys.argv[2:]))
+    """
+)
+
+
+@pytest.mark.parametrize("where", ["inside", "rename"])
+def test_killed_fit_leaves_no_fit_directory(tiny_job, tmp_path, where):
+    """SIGKILL while the fit directory is being written: in the writer, and just before the rename."""
     out = tmp_path / "FIT"
-    proc = subprocess.Popen(
-        P2V + ["fit", "--study", str(tiny_job.study), "--features", str(tiny_job.alexnet), "--out", str(out)],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"},
-    )
-    deadline = time.time() + 300
-    for line in proc.stdout:  # wait until the fit is midway, then kill it hard
-        if "fitting conv3" in line or time.time() > deadline:
+    args = ["fit", "--study", str(tiny_job.study), "--features", str(tiny_job.categories), "--out", str(out)]
+    proc = subprocess.Popen([sys.executable, "-c", PAUSED_FIT, where, *args], stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, cwd=tmp_path)
+    lines = []
+    for line in proc.stdout:
+        lines.append(line)
+        if line.startswith("PAUSED"):
             break
     proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    proc.wait(timeout=60)
+    assert any(line.startswith("PAUSED") for line in lines), "".join(lines)  # killed mid-write, not before
     assert proc.returncode == -signal.SIGKILL
     assert not out.exists()
-    leftovers = list(tmp_path.iterdir())
-    assert all(p.name.startswith(".") for p in leftovers), leftovers  # at most a hidden temporary
+    partial = [p for p in tmp_path.iterdir() if p.name.startswith(".FIT.tmp-")]
+    assert len(partial) == 1 and (partial[0] / "voxels.tsv").is_file()  # the write had begun
+    assert all(p.name.startswith(".") for p in tmp_path.iterdir())  # nothing that looks finished
     # The next run cleans up and finishes.
-    done = subprocess.run(P2V + ["fit", "--study", str(tiny_job.study), "--features", str(tiny_job.gabor),
-                                 "--out", str(out)], capture_output=True, text=True)
+    done = subprocess.run(P2V + args, capture_output=True, text=True)
     assert done.returncode == 0, done.stderr
     assert sorted(p.name for p in tmp_path.iterdir()) == ["FIT"]
 

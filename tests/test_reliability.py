@@ -51,6 +51,15 @@ def test_p_snr_property_matches_f_oneway(x):
     flat = x.reshape(-1, x.shape[2])
     constant = (flat == flat[:1]).all(axis=0)
     assert np.isnan(got[constant]).all()
+    # Equal image sums (exact here) mean no between-image variance: F = 0, p = 1. scipy's
+    # f_oneway rounds F to about -5e-33 there and returns NaN (found by hypothesis).
+    sums = x.sum(axis=0)
+    no_between = ~constant & (sums == sums[:1]).all(axis=0)
+    np.testing.assert_array_equal(got[no_between], 1.0)
+    expected[no_between] = 1.0
+    # rtol 1e-9: both compute the F statistic in float64 from a few exact sums; the p-values
+    # differ by the F distribution's evaluation (scipy.special's betainc, ~1e-14 relative)
+    # and the different order of the sums, far inside it.
     np.testing.assert_allclose(got[~constant], expected[~constant], rtol=1e-9, atol=1e-15)
 
 

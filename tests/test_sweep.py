@@ -9,17 +9,16 @@ import sys
 import time
 from pathlib import Path
 
+import distributed  # the test extra has it: missing, this module fails rather than skips
 import numpy as np
 import pytest
 
-distributed = pytest.importorskip("distributed")
-
-from encoding.cli import main  # noqa: E402
-from encoding.errors import InputError  # noqa: E402
-from encoding.pipeline import fit_study  # noqa: E402
-from encoding.study import load_study, save_study  # noqa: E402
-from encoding.sweep import load_plan, plan_units, run_sweep, unit_fingerprint  # noqa: E402
-from encoding.tsv import read_tsv  # noqa: E402
+from encoding.cli import main
+from encoding.errors import InputError
+from encoding.pipeline import fit_study
+from encoding.study import load_study, save_study
+from encoding.sweep import load_plan, plan_units, run_sweep, unit_fingerprint
+from encoding.tsv import read_tsv
 
 PLAN = """
 out = "sweep"

@@ -230,11 +230,9 @@ def test_peak_memory_does_not_grow_with_the_collection(fitted, tmp_path):
         np.save(tmp_path / f"c{n}.npy", rng.integers(0, 256, (n, SIZE, SIZE, 3), dtype=np.uint8))
         peaks[n] = peak_in_fresh_process(fitted["root"] / "FIT", tmp_path / f"out{n}", tmp_path / f"c{n}.npy")
     assert json.loads((tmp_path / "out4000" / "tuning.json").read_text())["n_images"] == 4000
-    (small, _), (large, _) = peaks[400], peaks[4000]
     growth = {n: peak - start for n, (peak, start) in peaks.items()}  # kB above the RSS after the imports
-    assert large <= 1.10 * small, (peaks, growth)
-    assert growth[4000] <= 1.10 * growth[400], (peaks, growth)
-    # Holding a quarter of the 3,600 extra images (2.6 MB of 10.5) would fail; the run itself
-    # (model, store, one batch: ~240 MB) measured 8 kB apart at the two sizes
+    # The bound is on the difference, not a ratio: 10% of the ~240 MB run (model, store, one
+    # batch) is more than all 10.5 MB of the 3,600 extra images. Holding a quarter of them
+    # (2.6 MB) fails it; the run itself measured 8 kB apart at the two sizes.
     extra_images_kb = (4000 - 400) * SIZE * SIZE * 3 / 1024
     assert growth[4000] - growth[400] <= 0.25 * extra_images_kb, (peaks, growth)

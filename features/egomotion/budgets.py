@@ -22,6 +22,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, replace
 
 from encoding.errors import InputError
+from encoding.hardware import FastPath, fast_path, resolve_device
 
 
 @dataclass(frozen=True)
@@ -44,7 +45,8 @@ class Budget:
     crop_size: int
     natural_images: int
     image_size: int
-    # bf16 autocast + channels_last (AMX on CPU); the numerics change, and it is recorded.
+    # The fast path where the device has one (encoding.hardware.fast_path: bf16 autocast
+    # only where it is native); the numerics change, and the choice is recorded.
     fast: bool = True
 
     @property
@@ -98,3 +100,12 @@ def get_budget(name: str, **overrides) -> Budget:
     if bad:
         raise InputError(f"budget values must be positive: {', '.join(bad)}")
     return replace(BUDGETS[name], **changes)
+
+
+def run_precision(budget: Budget, device: str, fast: bool | None = None, dtype: str | None = None) -> FastPath:
+    """The dtype and layout a run computes in: the budget's ``fast`` unless overridden, or a forced ``dtype``.
+
+    Checks ``device`` first, so that a missing GPU is one line before any work.
+    """
+    resolve_device(device)
+    return fast_path(device, budget.fast if fast is None else fast, dtype)

@@ -43,7 +43,10 @@ def _common(p: argparse.ArgumentParser, out_help: str) -> None:
     p.add_argument("--device", default="cpu", help="torch device (default: cpu)")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     p.add_argument("--no-fast", dest="fast", action="store_false", default=None,
-                   help="plain float32 instead of bf16 autocast + channels_last")
+                   help="plain float32, no channels_last (default: the fast path this device has natively: "
+                        "bf16 autocast only where the CPU runs bf16 in hardware; see `p2v info`)")
+    p.add_argument("--compute-dtype", default=None, choices=["float32", "bfloat16", "float16"],
+                   help="force the compute dtype, native or not")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument("--out", required=True, type=Path, help=out_help)
     p.add_argument("--force", action="store_true", help="overwrite an existing output directory")

@@ -17,9 +17,11 @@ import torch
 import torch.nn.functional as F
 from tqdm.auto import tqdm
 
+from encoding.hardware import EXACT, FastPath
+
 from .networks import DIGIT_SIZE, Classifier, FINETUNE_TOP, digit_bcnn, finetune_classifier, normalize_digits
 from .notation import build_network
-from .train import autocast, seeded, step_lr, to_memory_format
+from .train import autocast, seeded, step_lr, to_memory_format, to_precision_layout
 
 N_CLASSES = 10
 
@@ -56,7 +58,7 @@ def balanced_order(labels: np.ndarray, seed: int) -> np.ndarray:
 
 
 def extract_features(
-    base: torch.nn.Module, images: np.ndarray, batch_size: int = 500, device: str = "cpu", fast: bool = False,
+    base: torch.nn.Module, images: np.ndarray, batch_size: int = 500, device: str = "cpu", precision: FastPath = EXACT,
     progress: bool = False, desc: str = "features",
 ) -> torch.Tensor:
     """Flattened BCNN features (N, D) float32 on the CPU, for uint8 digits (N, 28, 28)."""
@@ -65,13 +67,13 @@ def extract_features(
     with torch.no_grad():
         for i in tqdm(range(0, len(images), batch_size), desc=desc, disable=not progress, mininterval=2.0):
             x = normalize_digits(torch.from_numpy(np.ascontiguousarray(images[i : i + batch_size])).to(device))
-            with autocast(device, fast):
-                f = base(to_memory_format(x, fast))
+            with autocast(device, precision):
+                f = base(to_memory_format(x, precision))
             out.append(f.float().flatten(1).cpu())
     return torch.cat(out) if out else torch.zeros((0, 0))
 
 
-def _train_classifier(model, batch_fn, n: int, iterations: int, batch_size: int, lr: float, generator, device, fast):
+def _train_classifier(model, batch_fn, n: int, iterations: int, batch_size: int, lr: float, generator, device, precision):
     params = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.Adam(params, lr=lr)
     model.train()
@@ -80,7 +82,7 @@ def _train_classifier(model, batch_fn, n: int, iterations: int, batch_size: int,
         step_lr(optimizer, lr, it, iterations)
         idx = torch.randint(0, n, (bs,), generator=generator)
         x, y = batch_fn(idx)
-        with autocast(device, fast):
+        with autocast(device, precision):
             logits = model(x)
         loss = F.cross_entropy(logits.float(), y)
         optimizer.zero_grad(set_to_none=True)
@@ -111,7 +113,7 @@ def finetune_frozen(
         xs = train_features.to(device)
         _train_classifier(
             model, lambda idx: (xs[idx.to(device)], y[idx].to(device)), len(y), iterations, batch_size, lr,
-            generator, device, fast=False,
+            generator, device, EXACT,
         )
         xt = test_features.to(device)
         return _error(lambda i, j: model(xt[i:j]), len(yt), yt)
@@ -119,7 +121,7 @@ def finetune_frozen(
 
 def train_scratch(
     train_images: np.ndarray, train_labels: np.ndarray, test_images: np.ndarray, test_labels: np.ndarray,
-    iterations: int, batch_size: int, lr: float, seed: int, device: str = "cpu", fast: bool = False,
+    iterations: int, batch_size: int, lr: float, seed: int, device: str = "cpu", precision: FastPath = EXACT,
 ) -> float:
     """Train the whole BCNN-F500-D-Op from random weights; return the test error rate."""
     x = normalize_digits(torch.from_numpy(np.ascontiguousarray(train_images))).to(device)
@@ -128,17 +130,16 @@ def train_scratch(
     generator = torch.Generator().manual_seed(seed)
     with seeded(seed, device):
         model = finetune_classifier(digit_bcnn(), (1, DIGIT_SIZE, DIGIT_SIZE), N_CLASSES).to(device)
-        if fast:
-            model = model.to(memory_format=torch.channels_last)
+        model = to_precision_layout(model, precision)
         _train_classifier(
-            model, lambda idx: (to_memory_format(x[idx.to(device)], fast), y[idx].to(device)), len(y),
-            iterations, batch_size, lr, generator, device, fast,
+            model, lambda idx: (to_memory_format(x[idx.to(device)], precision), y[idx].to(device)), len(y),
+            iterations, batch_size, lr, generator, device, precision,
         )
 
         def predict(i: int, j: int) -> torch.Tensor:
             xt = normalize_digits(torch.from_numpy(np.ascontiguousarray(test_images[i:j]))).to(device)
-            with autocast(device, fast):
-                return model(to_memory_format(xt, fast)).float()
+            with autocast(device, precision):
+                return model(to_memory_format(xt, precision)).float()
 
         return _error(predict, len(yt), yt)
 
@@ -147,7 +148,7 @@ def finetune_digits(
     bases: dict[str, torch.nn.Module | None],
     train_images: np.ndarray, train_labels: np.ndarray, test_images: np.ndarray, test_labels: np.ndarray,
     n_labels: list[int], runs: int = 3, iterations: int = 400, batch_size: int = 64, lr: float = 1e-3,
-    seed: int = 0, device: str = "cpu", fast: bool = False, progress: bool = True,
+    seed: int = 0, device: str = "cpu", precision: FastPath = EXACT, progress: bool = True,
 ) -> list[FinetuneRun]:
     """Every method x label budget x run; ``bases[method] = None`` means train from scratch.
 
@@ -165,8 +166,8 @@ def finetune_digits(
     for method, base in bases.items():
         if base is not None:
             start = time.perf_counter()
-            f_pool = extract_features(base, train_images[pool], device=device, fast=fast, progress=progress, desc=f"features {method}")
-            f_test = extract_features(base, test_images, device=device, fast=fast, progress=progress, desc=f"features {method} (test)")
+            f_pool = extract_features(base, train_images[pool], device=device, precision=precision, progress=progress, desc=f"features {method}")
+            f_test = extract_features(base, test_images, device=device, precision=precision, progress=progress, desc=f"features {method} (test)")
             rms = float(f_pool.square().mean().sqrt()) or 1.0
             f_pool, f_test = f_pool / rms, f_test / rms
             feature_seconds = (time.perf_counter() - start) / (len(n_labels) * runs)
@@ -178,7 +179,7 @@ def finetune_digits(
                 if base is None:
                     err = train_scratch(
                         train_images[idx], train_labels[idx], test_images, test_labels,
-                        iterations, batch_size, lr, run_seed, device, fast,
+                        iterations, batch_size, lr, run_seed, device, precision,
                     )
                     extra = 0.0
                 else:

@@ -20,6 +20,8 @@ import torch
 import torch.nn.functional as F
 from tqdm.auto import tqdm
 
+from encoding.hardware import EXACT, FastPath
+
 from .camera import CameraRanges, sample_camera_pairs
 from .networks import SiameseNet, normalize_rgb
 from .train import autocast, to_memory_format
@@ -44,7 +46,7 @@ class ProbeRun:
 
 def transformation_accuracy(
     net: SiameseNet, images: np.ndarray, crop_size: int, n_pairs: int = 512, seed: int = 0,
-    ranges: CameraRanges = CameraRanges(), batch_size: int = 64, device: str = "cpu", fast: bool = False,
+    ranges: CameraRanges = CameraRanges(), batch_size: int = 64, device: str = "cpu", precision: FastPath = EXACT,
 ) -> dict[str, float]:
     """Per-head accuracy of the egomotion network on fresh pairs of (held-out) ``images``."""
     photos = torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).contiguous().to(device)
@@ -56,8 +58,8 @@ def transformation_accuracy(
         while done < n_pairs:
             n = min(batch_size, n_pairs - done)
             pairs = sample_camera_pairs(photos, n, crop_size, generator, ranges)
-            with autocast(device, fast):
-                logits = net(to_memory_format(normalize_rgb(pairs.a), fast), to_memory_format(normalize_rgb(pairs.b), fast))
+            with autocast(device, precision):
+                logits = net(to_memory_format(normalize_rgb(pairs.a), precision), to_memory_format(normalize_rgb(pairs.b), precision))
             for k, v in logits.items():
                 correct[k] = correct.get(k, 0) + int((v.argmax(1).cpu() == pairs.labels[k]).sum())
             done += n
@@ -66,7 +68,7 @@ def transformation_accuracy(
 
 def layer_features(
     trunk: torch.nn.Sequential, images: np.ndarray, input_size: int, pooled: int = 2,
-    batch_size: int = 32, device: str = "cpu", fast: bool = False, progress: bool = False,
+    batch_size: int = 32, device: str = "cpu", precision: FastPath = EXACT, progress: bool = False,
 ) -> dict[str, np.ndarray]:
     """ReLU outputs of conv1-conv5, average-pooled to ``pooled`` x ``pooled``, flattened.
 
@@ -79,8 +81,8 @@ def layer_features(
             x = torch.from_numpy(np.ascontiguousarray(images[i : i + batch_size])).to(device)
             x = x.permute(0, 3, 1, 2).float() / 255.0
             x = F.interpolate(x, size=(input_size, input_size), mode="bilinear", align_corners=False, antialias=True)
-            x = to_memory_format(normalize_rgb(x), fast)
-            with autocast(device, fast):
+            x = to_memory_format(normalize_rgb(x), precision)
+            with autocast(device, precision):
                 for name, module in trunk.named_children():
                     x = module(x)
                     if name.startswith("relu"):

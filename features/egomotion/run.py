@@ -27,7 +27,7 @@ import torch
 from encoding.atomic import atomic_directory, atomic_file
 from encoding.errors import InputError
 
-from .budgets import get_budget
+from .budgets import get_budget, run_precision
 from .files import load_state, read_csv, read_json, say, write_csv, write_json
 
 DIGIT_METHODS_ALL = (("egomotion", None), ("sfa", 10.0), ("sfa", 100.0))
@@ -50,7 +50,7 @@ def _pretrain_digits(a) -> None:
     from .train import method_name, pretrain_digits
 
     budget = get_budget(a.budget, iterations=a.iterations, batch_size=a.batch_size, lr=a.lr)
-    fast = budget.fast if a.fast is None else a.fast
+    precision = run_precision(budget, a.device, a.fast, a.compute_dtype)
     if a.method == "all":
         if a.margin is not None:
             raise InputError("--margin goes with --method sfa; --method all uses margins 10 and 100")
@@ -61,12 +61,13 @@ def _pretrain_digits(a) -> None:
     data = load_digit_data(a.mnist, a.download)
     say(f"data: {data.note}")
     say(f"budget: {budget.name}: {budget.iterations} iterations x {budget.batch_size} pairs = {budget.pairs} pairs per method"
-        f"{' (bf16 autocast)' if fast else ''}, device {a.device}")
+        f", device {a.device}")
+    say(f"precision: {precision.describe()}")
     with atomic_directory(a.out, force=a.force) as tmp:
         for (method, margin), name in zip(methods, names):
             result = pretrain_digits(
                 data.train_images, method, margin, budget.iterations, budget.batch_size, budget.lr,
-                seed=a.seed, device=a.device, fast=fast, progress=not a.quiet,
+                seed=a.seed, device=a.device, precision=precision, progress=not a.quiet,
             )
             folder = tmp / name
             folder.mkdir()
@@ -117,7 +118,8 @@ def _finetune_digits(a, found) -> None:
     from .table import METHOD_ORDER
 
     budget = get_budget(a.budget, finetune_iterations=a.iterations, finetune_batch=a.batch_size, finetune_lr=a.lr)
-    fast = budget.fast if a.fast is None else a.fast
+    precision = run_precision(budget, a.device, a.fast, a.compute_dtype)
+    say(f"precision: {precision.describe()}")
     data = load_digit_data(a.mnist, a.download)
     say(f"data: {data.note}")
     notes = [data.note]
@@ -149,7 +151,7 @@ def _finetune_digits(a, found) -> None:
     start = time.perf_counter()
     runs = finetune_digits(
         bases, data.train_images, data.train_labels, test_x, test_y, n_labels, a.runs, budget.finetune_iterations,
-        budget.finetune_batch, budget.finetune_lr, seed=a.seed, device=a.device, fast=fast, progress=not a.quiet,
+        budget.finetune_batch, budget.finetune_lr, seed=a.seed, device=a.device, precision=precision, progress=not a.quiet,
     )
     seconds = time.perf_counter() - start
     finetune_seconds = {m: float(sum(r.seconds for r in runs if r.method == m)) for m in bases}
@@ -157,7 +159,7 @@ def _finetune_digits(a, found) -> None:
         write_csv(tmp / "finetune.csv", [r.to_dict() for r in runs])
         write_json(tmp / "finetune.json", {
             "data": "digits", "data_source": data.source, "notes": notes, "n_labels": n_labels, "skipped_n_labels": skipped,
-            "runs": a.runs, "n_test": len(test_y), "budget": budget.to_dict(), "fast_bf16": fast, "seed": a.seed,
+            "runs": a.runs, "n_test": len(test_y), "budget": budget.to_dict(), "precision": precision.to_dict(), "seed": a.seed,
             "pretrained": str(a.pretrained), "pretrain_seconds": pretrain_seconds, "finetune_seconds": finetune_seconds,
             "seconds": seconds,
         })

@@ -15,7 +15,7 @@ import torch
 from encoding.atomic import atomic_directory
 from encoding.errors import InputError
 
-from .budgets import get_budget
+from .budgets import get_budget, run_precision
 from .files import load_state, say, write_csv, write_json
 
 
@@ -46,18 +46,19 @@ def pretrain_natural_command(a) -> None:
                         crop_size=a.crop_size, natural_images=a.n_images, image_size=a.image_size)
     if budget.crop_size < 67:
         raise InputError(f"--crop-size must be at least 67 for CaffeNet's conv1-pool5, got {budget.crop_size}")
-    fast = budget.fast if a.fast is None else a.fast
+    precision = run_precision(budget, a.device, a.fast, a.compute_dtype)
     train, heldout = _split_natural(budget, a.seed)
     say(f"data: {train.note}; held out: {heldout.note}")
     say(f"budget: {budget.name}: {budget.natural_iterations} iterations x {budget.natural_batch} pairs, "
-        f"crops {budget.crop_size}px{' (bf16 autocast)' if fast else ''}, device {a.device}")
+        f"crops {budget.crop_size}px, device {a.device}")
+    say(f"precision: {precision.describe()}")
     ranges = CameraRanges()
     result = pretrain_natural(
         train.images, budget.crop_size, budget.natural_iterations, budget.natural_batch, budget.natural_lr,
-        seed=a.seed, device=a.device, fast=fast, ranges=ranges, progress=not a.quiet,
+        seed=a.seed, device=a.device, precision=precision, ranges=ranges, progress=not a.quiet,
     )
     accuracy = transformation_accuracy(result.net, heldout.images, budget.crop_size, a.heldout_pairs, a.seed + 7,
-                                       ranges, device=a.device, fast=fast)
+                                       ranges, device=a.device, precision=precision)
     say(format_transformation_table(accuracy, ranges.bins, a.heldout_pairs))
     with seeded(a.seed + 1, "cpu"):
         full = CaffeNet()  # fc6-fc8 keep this seeded random initialisation
@@ -101,7 +102,8 @@ def finetune_natural_command(a, found) -> None:
 
     folder, info = found[0]
     cfg = info["config"]
-    fast = get_budget(a.budget).fast if a.fast is None else a.fast
+    precision = run_precision(get_budget(a.budget), a.device, a.fast, a.compute_dtype)
+    say(f"precision: {precision.describe()}")
     size = int(info["budget"]["image_size"])
     images = load_natural_images(a.n_images or 600, size, a.seed + 2)
     if images.source != "embedded-stimuli":
@@ -113,7 +115,7 @@ def finetune_natural_command(a, found) -> None:
         untrained = natural_trunk()  # the very initialisation egomotion training started from
     rows = []
     for network, trunk in (("egomotion", trained.features), ("untrained", untrained)):
-        feats = layer_features(trunk, images.images, int(cfg["crop_size"]), device=a.device, fast=fast, progress=not a.quiet)
+        feats = layer_features(trunk, images.images, int(cfg["crop_size"]), device=a.device, precision=precision, progress=not a.quiet)
         rows += [r.to_dict() for r in linear_probes(feats, images.labels, network, tuple(a.per_category), a.runs, a.seed)]
         say(f"probed {network}")
     with atomic_directory(a.out, force=a.force) as tmp:
@@ -122,6 +124,6 @@ def finetune_natural_command(a, found) -> None:
             "data": "natural", "data_source": images.source, "notes": [images.note], "per_category": a.per_category,
             "runs": a.runs, "pretrained": str(folder), "heldout_transformation_accuracy": info.get("heldout_transformation_accuracy"),
             "heldout_pairs": info.get("heldout_pairs"), "chance": info.get("chance"), "pretrain_seconds": info.get("seconds"),
-            "fast_bf16": fast, "seed": a.seed,
+            "precision": precision.to_dict(), "seed": a.seed,
         })
     say(f"wrote {a.out}")

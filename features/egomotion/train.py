@@ -16,6 +16,7 @@ import torch
 from tqdm.auto import tqdm
 
 from encoding.errors import InputError
+from encoding.hardware import EXACT, FastPath
 
 from .camera import CameraRanges, sample_camera_pairs
 from .losses import contrastive_loss, egomotion_loss, feature_distance
@@ -70,13 +71,17 @@ def seeded(seed: int, device: str | torch.device = "cpu") -> Iterator[None]:
         yield
 
 
-def autocast(device: str | torch.device, fast: bool):
-    """bf16 autocast when ``fast`` (AMX on CPU, tensor cores on GPU); a no-op otherwise."""
-    return torch.autocast(device_type=torch.device(device).type, dtype=torch.bfloat16, enabled=fast)
+def autocast(device: str | torch.device, precision: FastPath):
+    """Autocast to the fast path's 16-bit dtype, or a no-op for float32."""
+    return torch.autocast(device_type=torch.device(device).type, dtype=precision.torch_dtype, enabled=precision.reduced)
 
 
-def to_memory_format(x: torch.Tensor, fast: bool) -> torch.Tensor:
-    return x.contiguous(memory_format=torch.channels_last) if fast and x.dim() == 4 else x
+def to_memory_format(x: torch.Tensor, precision: FastPath) -> torch.Tensor:
+    return x.contiguous(memory_format=torch.channels_last) if precision.channels_last and x.dim() == 4 else x
+
+
+def to_precision_layout(net: torch.nn.Module, precision: FastPath) -> torch.nn.Module:
+    return net.to(memory_format=torch.channels_last) if precision.channels_last else net
 
 
 def step_lr(optimizer: torch.optim.Optimizer, base_lr: float, iteration: int, iterations: int, warmup: float = 0.05) -> None:
@@ -149,7 +154,7 @@ def pretrain_digits(
     lr: float = 1e-3,
     seed: int = 0,
     device: str = "cpu",
-    fast: bool = False,
+    precision: FastPath = EXACT,
     close_fraction: float = 0.5,
     log_every: int = 50,
     progress: bool = True,
@@ -169,14 +174,13 @@ def pretrain_digits(
     generator = torch.Generator().manual_seed(seed)
     with seeded(seed, device):
         net = digit_siamese(with_top=method == "egomotion").to(device)
-        if fast:
-            net = net.to(memory_format=torch.channels_last)
+        net = to_precision_layout(net, precision)
 
         def step(_: int) -> tuple[torch.Tensor, dict]:
             pairs = sample_digit_pairs(raw, batch_size, generator, close_fraction if method == "sfa" else None)
-            a = to_memory_format(normalize_digits(pairs.a), fast)
-            b = to_memory_format(normalize_digits(pairs.b), fast)
-            with autocast(device, fast):
+            a = to_memory_format(normalize_digits(pairs.a), precision)
+            b = to_memory_format(normalize_digits(pairs.b), precision)
+            with autocast(device, precision):
                 if method == "egomotion":
                     logits = net(a, b)
                     labels = {k: v.to(device) for k, v in pairs.labels.items()}
@@ -196,7 +200,7 @@ def pretrain_digits(
     net = net.to(memory_format=torch.contiguous_format).eval()
     config = {
         "method": method, "margin": margin, "iterations": iterations, "batch_size": batch_size, "lr": lr,
-        "seed": seed, "device": str(device), "fast_bf16": fast, "n_images": int(len(images)),
+        "seed": seed, "device": str(device), "precision": precision.to_dict(), "n_images": int(len(images)),
         "close_fraction": close_fraction if method == "sfa" else None, "optimizer": "Adam, lr/10 for the last quarter",
     }
     return PretrainResult(name, "digits", net, history, seconds, iterations * batch_size, config)
@@ -210,7 +214,7 @@ def pretrain_natural(
     lr: float = 1e-4,
     seed: int = 0,
     device: str = "cpu",
-    fast: bool = False,
+    precision: FastPath = EXACT,
     ranges: CameraRanges = CameraRanges(),
     log_every: int = 50,
     progress: bool = True,
@@ -227,14 +231,13 @@ def pretrain_natural(
     generator = torch.Generator().manual_seed(seed)
     with seeded(seed, device):
         net = natural_siamese(crop_size).to(device)
-        if fast:
-            net = net.to(memory_format=torch.channels_last)
+        net = to_precision_layout(net, precision)
 
         def step(_: int) -> tuple[torch.Tensor, dict]:
             pairs = sample_camera_pairs(photos, batch_size, crop_size, generator, ranges)
-            a = to_memory_format(normalize_rgb(pairs.a), fast)
-            b = to_memory_format(normalize_rgb(pairs.b), fast)
-            with autocast(device, fast):
+            a = to_memory_format(normalize_rgb(pairs.a), precision)
+            b = to_memory_format(normalize_rgb(pairs.b), precision)
+            with autocast(device, precision):
                 logits = net(a, b)
                 labels = {k: v.to(device) for k, v in pairs.labels.items()}
                 return egomotion_loss(logits, labels), _accuracies(logits, labels)
@@ -245,7 +248,7 @@ def pretrain_natural(
     net = net.to(memory_format=torch.contiguous_format).eval()
     config = {
         "method": "egomotion", "iterations": iterations, "batch_size": batch_size, "lr": lr, "seed": seed,
-        "device": str(device), "fast_bf16": fast, "crop_size": crop_size, "n_images": int(len(images)),
+        "device": str(device), "precision": precision.to_dict(), "crop_size": crop_size, "n_images": int(len(images)),
         "image_size": list(images.shape[1:3]), "ranges": ranges.to_dict(), "optimizer": "Adam, lr/10 for the last quarter",
     }
     return PretrainResult("egomotion", "natural", net, history, seconds, iterations * batch_size, config)
