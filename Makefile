@@ -2,7 +2,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench clean
+.PHONY: demo test test-old-kernels bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || python3 -m venv $(VENV)
@@ -15,6 +15,15 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -q
+
+# ridge, distributed, extraction, Gabor, egomotion and determinism with torch's default
+# (non-vectorised) kernels, oneDNN capped at AVX2 and OpenBLAS's Haswell kernels
+OLD_KERNELS := ATEN_CPU_CAPABILITY=default ONEDNN_MAX_CPU_ISA=AVX2 OPENBLAS_CORETYPE=Haswell
+SENSITIVE := tests/test_ridge.py tests/test_ridge_new_data.py tests/test_distributed.py tests/test_extract.py \
+	tests/test_gabor.py tests/test_convnet.py tests/test_egomotion_*.py tests/test_interruption.py tests/test_hardware.py
+
+test-old-kernels: $(STAMP)
+	$(OLD_KERNELS) $(PY) -m pytest -q $(SENSITIVE)
 
 bench: $(STAMP)
 	$(PY) -m pip install -q -e '.[bench]'

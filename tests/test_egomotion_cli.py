@@ -28,7 +28,8 @@ def test_digit_chain_pretrain_finetune_table(tmp_path, capsys):
     assert main(["table", "--finetune", str(fin), "--out", str(tab)]) == 0
     with open(tab / "table.csv", newline="") as fh:
         rows = list(csv.DictReader(fh))
-    assert list(rows[0]) == ["method", "n_labels", "error_mean", "error_sd", "runs"]
+    assert list(rows[0]) == ["method", "n_labels", "error_mean", "error_sd", "runs", "protocol", "train_error_mean"]
+    assert {r["protocol"] for r in rows} == {"-/tuned", "tuned/tuned"}
     assert [(r["method"], r["n_labels"]) for r in rows] == [
         (m, n) for m in ("scratch", "sfa_m10", "sfa_m100", "egomotion") for n in ("100", "300")
     ]
@@ -41,7 +42,7 @@ def test_digit_chain_pretrain_finetune_table(tmp_path, capsys):
         assert float(r["error_sd"]) == pytest.approx(np.std(errs, ddof=1), abs=1e-5)
         assert all(e == pytest.approx(round(e * 50) / 50) for e in errs)  # errors count wrong digits out of 50
     text = capsys.readouterr().out
-    assert "n/a" in text and "runtime" in text and "SFA (m=100)" in text
+    assert "(seed 20.1)" in text and "runtime" in text and "SFA (m=100)" in text  # the seed's Table 2.1 beside ours
     assert main(["table", "--finetune", str(fin), "--out", str(tab)]) == 2  # refuses to overwrite
 
 

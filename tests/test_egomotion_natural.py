@@ -17,4 +17,5 @@ def test_ridge_probe_matches_scikit_learn():
     ours = ridge_classifier(x, y, alpha=3.0)(xt)
     ref = RidgeClassifier(alpha=3.0).fit(x, y).predict(xt)
     np.testing.assert_array_equal(ours, ref)
-    assert balanced_accuracy(yt, ours) == pytest.approx(balanced_accuracy_score(yt, ours))
+    # the mean of two recalls k / n, both in float64: three roundings each way (<= 6 ulps apart)
+    assert balanced_accuracy(yt, ours) == pytest.approx(balanced_accuracy_score(yt, ours), rel=8 * 2.0 ** -52)

@@ -9,6 +9,29 @@ from features.caffenet import CaffeNet
 from features.egomotion.networks import digit_siamese, finetune_classifier, natural_siamese
 from features.egomotion.notation import LayerDefaults, OutputHeads, build_network, output_shape, parse_notation
 
+U = 2.0 ** -24  # float32 unit roundoff
+
+
+def float32_error_bound(net: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+    """Elementwise bound on |float32 net(x) - exact net(x)| for any summation order (Higham, Thm 3.5).
+
+    A K-term dot product plus bias errs by <= gamma(K + 1) (|W| |x| + |b|), gamma(n) = n u / (1 - n u);
+    errors already in x pass through |W|; ReLU and max-pooling are exact and 1-Lipschitz.
+    """
+    x, e = x.double(), torch.zeros_like(x, dtype=torch.float64)
+    with torch.no_grad():
+        for m in net:
+            if isinstance(m, nn.Conv2d):
+                def conv(t, w, b=None):
+                    return F.conv2d(t, w, b, m.stride, m.padding, m.dilation, m.groups)
+                w, b, k = m.weight.double(), m.bias.double(), m.weight[0].numel() + 1
+                e = conv(e, w.abs()) + k * U / (1 - k * U) * conv(x.abs() + e, w.abs(), b.abs())
+                x = conv(x, w, b)
+            else:
+                assert isinstance(m, (nn.ReLU, nn.MaxPool2d)), m
+                x, e = m(x), m(e)
+    return e
+
 
 def test_parse_tokens():
     layers = parse_notation("C96-P-C256-P")
@@ -17,7 +40,7 @@ def test_parse_tokens():
     c, p, d = parse_notation("C96k11s4p2-P3s2-D0.3")
     assert (c.kernel, c.stride, c.padding) == (11, 4, 2)
     assert (p.kernel, p.stride) == (3, 2)
-    assert d.p == pytest.approx(0.3)
+    assert d.p == pytest.approx(0.3, rel=0, abs=0)  # float("0.3"): the same double
     assert parse_notation("F1000-D-Op")[1].p == 0.5
 
 
@@ -38,7 +61,8 @@ def test_digit_bcnn_layers_and_plain_forward():
     x = torch.randn(3, 1, 28, 28)
     ref = F.max_pool2d(F.relu(F.conv2d(x, net.conv1.weight, net.conv1.bias)), 2)
     ref = F.max_pool2d(F.relu(F.conv2d(ref, net.conv2.weight, net.conv2.bias)), 2)
-    torch.testing.assert_close(net(x), ref)
+    # the modules make these very calls on the same tensors: the same kernels, bit for bit
+    torch.testing.assert_close(net(x), ref, rtol=0, atol=0)
 
 
 def test_top_network_with_heads():
@@ -51,7 +75,9 @@ def test_top_network_with_heads():
     out = net(x)
     assert {k: v.shape[1] for k, v in out.items()} == {"tx": 7, "ty": 7, "rotation": 20}
     hidden = F.relu(F.linear(x.flatten(1), net.fc1.weight, net.fc1.bias))
-    torch.testing.assert_close(out["rotation"], F.linear(hidden, net.output.heads["rotation"].weight, net.output.heads["rotation"].bias))
+    # the same F.linear calls on the same tensors (dropout is the identity in eval): bit for bit
+    torch.testing.assert_close(out["rotation"], F.linear(hidden, net.output.heads["rotation"].weight, net.output.heads["rotation"].bias),
+                               rtol=0, atol=0)
     with pytest.raises(InputError):
         build_network("F10-Op", (4,))  # Op without heads
 
@@ -69,8 +95,10 @@ def test_siamese_shares_weights_and_trunk_loads_into_caffenet():
     net = digit_siamese().eval()
     a, b = torch.randn(2, 1, 28, 28), torch.randn(2, 1, 28, 28)
     fa, fb = net.pair_features(a, b)
-    torch.testing.assert_close(fa, net.base(a))
-    torch.testing.assert_close(fb, net.base(b))
+    # pair_features runs a batch of 4, base(a) one of 2: a kernel may sum in another order for another batch
+    # size, so each may err by the worst-case float32 bound (~1e-3 of the largest value here).
+    torch.testing.assert_close(fa, net.base(a), rtol=0, atol=2 * float(float32_error_bound(net.base, a).max()))
+    torch.testing.assert_close(fb, net.base(b), rtol=0, atol=2 * float(float32_error_bound(net.base, b).max()))
     assert net.top.fc1.in_features == 2 * 256 * 4 * 4
     nat = natural_siamese(67)
     CaffeNet().features.load_state_dict(nat.base.state_dict(), strict=True)

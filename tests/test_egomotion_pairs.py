@@ -14,6 +14,12 @@ from features.egomotion.pairs import (
 )
 
 
+# Images here are float64, as are scipy's references. A bilinear sample is off by (coordinate error) x
+# (pixel step <= 1) plus its own rounding: <= 32 float64 roundings of coordinates <= 80 px (affine_grid,
+# grid_sample's unnormalisation, scipy's own transform, cos/sin of the angle, the 4-term weighted sum).
+F64_SAMPLING = 32 * 2.0 ** -52 * 80  # 5.7e-13
+
+
 def _digit(seed=0):
     rng = np.random.default_rng(seed)
     img = np.zeros((28, 28))
@@ -25,7 +31,7 @@ def test_integer_shift_moves_whole_pixels():
     img = _digit()
     out = warp(torch.tensor(img)[None, None], torch.tensor([2]), torch.tensor([-3]), torch.tensor([0.0]))[0, 0]
     # +tx moves right (columns), +ty moves down (rows)
-    np.testing.assert_allclose(out.numpy(), ndimage.shift(img, (-3, 2), order=0), rtol=0, atol=1e-12)
+    np.testing.assert_allclose(out.numpy(), ndimage.shift(img, (-3, 2), order=0), rtol=0, atol=F64_SAMPLING)
 
 
 @pytest.mark.parametrize("angle", [17.0, -29.5])
@@ -33,7 +39,7 @@ def test_rotation_matches_scipy(angle):
     img = _digit(1)
     out = warp(torch.tensor(img)[None, None], torch.tensor([0]), torch.tensor([0]), torch.tensor([angle]))[0, 0]
     ref = ndimage.rotate(img, angle, reshape=False, order=1, mode="constant", cval=0.0)
-    np.testing.assert_allclose(out.numpy(), ref, atol=1e-9)
+    np.testing.assert_allclose(out.numpy(), ref, rtol=0, atol=F64_SAMPLING)
 
 
 def test_known_pair_gets_right_bins_and_image():
@@ -45,7 +51,7 @@ def test_known_pair_gets_right_bins_and_image():
     # bins of 3 degrees from -30: 10.5 -> floor(40.5 / 3) = 13, -30 -> 0, 29.99 -> 19
     assert pairs.labels["rotation"].tolist() == [13, 0, 19]
     ref = ndimage.shift(ndimage.rotate(img, 10.5, reshape=False, order=1), (-3, 2), order=0)
-    np.testing.assert_allclose(pairs.b[0, 0].numpy(), ref, atol=1e-9)
+    np.testing.assert_allclose(pairs.b[0, 0].numpy(), ref, rtol=0, atol=F64_SAMPLING)
     np.testing.assert_array_equal(pairs.a[0, 0].numpy(), img)
 
 
@@ -92,8 +98,8 @@ def test_camera_pan_shifts_content():
     p = _pair(photo, tx=1.0, ty=-1.0)
     a, b = p.a[0].numpy(), p.b[0].numpy()
     # the camera pans right/up by one pixel: b[y, x] = a[y - 1, x + 1]
-    np.testing.assert_allclose(b[:, 1:, :-1], a[:, :-1, 1:], atol=1e-12)
-    np.testing.assert_allclose(a, photo[0, :, 25:40, 33:48].numpy(), atol=1e-12)
+    np.testing.assert_allclose(b[:, 1:, :-1], a[:, :-1, 1:], rtol=0, atol=F64_SAMPLING)
+    np.testing.assert_allclose(a, photo[0, :, 25:40, 33:48].numpy(), rtol=0, atol=F64_SAMPLING)
 
 
 def test_camera_zoom_magnifies_about_centre():
@@ -101,13 +107,13 @@ def test_camera_zoom_magnifies_about_centre():
     a, b = p.a[0].numpy(), p.b[0].numpy()
     c = 7  # centre of a 15-pixel crop; b at offset 2k shows a at offset k
     for k in (-3, -1, 2, 3):
-        np.testing.assert_allclose(b[:, c + 2 * k, c + 2 * k], a[:, c + k, c + k], atol=1e-12)
+        np.testing.assert_allclose(b[:, c + 2 * k, c + 2 * k], a[:, c + k, c + k], rtol=0, atol=F64_SAMPLING)
 
 
 def test_camera_roll_turns_content_clockwise():
     p = _pair(_photo(seed=2), rotation=90.0, ranges=CameraRanges(rotation=90.0))
     a, b = p.a[0].numpy(), p.b[0].numpy()
-    np.testing.assert_allclose(b, np.rot90(a, k=-1, axes=(1, 2)), atol=1e-9)
+    np.testing.assert_allclose(b, np.rot90(a, k=-1, axes=(1, 2)), rtol=0, atol=F64_SAMPLING)
 
 
 def test_camera_bins():
@@ -136,5 +142,7 @@ def test_sampled_camera_pairs_stay_inside_photo():
     scale = (100 - 1) / 2 / radius
     worst = CameraMotion(torch.tensor([3.875]), torch.tensor([-3.875]), torch.tensor([1 / 1.2]), torch.tensor([15.0]))
     grid = view_grid(torch.tensor([[49.5, 59.5]]), torch.tensor([scale]), worst, 31, (120, 100))
-    assert float(grid.abs().max()) <= 1.0 + 1e-9
-    assert math.isclose(radius, 0.125 * 31 * math.sqrt(2) + 15 * math.sqrt(2) * 1.2)
+    # float64 grid: a few roundings of coordinates <= 100 px, normalised by 2 / 99 (each <= 2**-52 x 2)
+    assert float(grid.abs().max()) <= 1.0 + 16 * 2.0 ** -52
+    # the same float64 products and sum: a few ulps
+    assert math.isclose(radius, 0.125 * 31 * math.sqrt(2) + 15 * math.sqrt(2) * 1.2, rel_tol=4 * 2.0 ** -52)

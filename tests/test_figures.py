@@ -162,18 +162,21 @@ def test_grey_where_not_fitted_and_accuracy_scale(fake):
     for kind in ("layer", "accuracy"):
         fig, image = redraw(fake, kind), read_png(getattr(fake["paths"], f"{kind}_png"))
         row, col = pixel_of(fig, fake["x"][0], fake["y"][0], image.shape[0])
-        np.testing.assert_allclose(image[row, col], NOT_FITTED_GREY[:3], atol=2 / 255)
+        # an opaque square's inside pixel: the 8-bit PNG holds each channel as k / 255, rounded (Agg)
+        # or, at worst, truncated: <= 1/255
+        np.testing.assert_allclose(image[row, col], NOT_FITTED_GREY[:3], rtol=0, atol=1 / 255)
     accuracy = image
     row, col = pixel_of(fig, fake["x"][1], fake["y"][1], accuracy.shape[0])
-    top = matplotlib.colormaps["viridis"](1.0)[:3]  # test r 0.7 = top of the scale
-    np.testing.assert_allclose(accuracy[row, col], top, atol=3 / 255)
+    top = matplotlib.colormaps["viridis"](1.0)[:3]  # test r 0.7 = top of the scale (0.7 / 0.7 = 1: exact)
+    np.testing.assert_allclose(accuracy[row, col], top, rtol=0, atol=1 / 255)  # 8-bit PNG, as above
 
 
 def test_opacity_reaches_one_at_the_cutoff():
     r = np.array([-0.2, 0.0, 0.1, 0.2, 0.3, 0.5])
     sig = np.array([False, False, False, False, True, True])
-    np.testing.assert_allclose(layer_alpha(r, sig, 0.2), [0.0, 0.0, 0.5, 1.0, 1.0, 1.0])
-    np.testing.assert_allclose(layer_alpha(r, np.ones(6, bool), 0.2), 1.0)
+    # one float64 division (0.1 / 0.2 is exactly 0.5), then clip and where: <= 1 ulp
+    np.testing.assert_allclose(layer_alpha(r, sig, 0.2), [0.0, 0.0, 0.5, 1.0, 1.0, 1.0], rtol=2.0 ** -52, atol=0)
+    np.testing.assert_allclose(layer_alpha(r, np.ones(6, bool), 0.2), 1.0, rtol=0, atol=0)  # where's 1.0
 
 
 def test_outlines_run_along_the_square_edges():
@@ -184,20 +187,24 @@ def test_outlines_run_along_the_square_edges():
         inside = roi == name
         points = np.vstack(outlines[name])
         assert len(outlines[name]) == 1  # one closed boundary per rectangular patch
-        np.testing.assert_allclose(points.min(axis=0), [x[inside].min() - 1, y[inside].min() - 1])
-        np.testing.assert_allclose(points.max(axis=0), [x[inside].max() + 1, y[inside].max() + 1])
+        # float64 on a grid of quarter pitches, the 0.5 level midway between 0 and 1: dyadic and exact
+        # in practice; allow a few roundings of coordinates <= 100
+        edge = 8 * 2.0 ** -52 * 100
+        np.testing.assert_allclose(points.min(axis=0), [x[inside].min() - 1, y[inside].min() - 1], rtol=0, atol=edge)
+        np.testing.assert_allclose(points.max(axis=0), [x[inside].max() + 1, y[inside].max() + 1], rtol=0, atol=edge)
 
 
 def test_nifti_maps_at_ijk(fake):
     acc = nib.load(fake["paths"].accuracy_nifti)
     layer = nib.load(fake["paths"].layer_nifti)
     for image in (acc, layer):
-        np.testing.assert_allclose(image.affine, fake["affine"])
+        np.testing.assert_allclose(image.affine, fake["affine"], rtol=2.0 ** -24, atol=0)  # the header's float32 sform
         assert image.shape == fake["shape"]
     acc, layer = np.asarray(acc.dataobj), np.asarray(layer.dataobj)
     for v, (i, j, k) in enumerate(fake["ijk"]):
         if fake["stationary"][v]:
-            assert acc[i, j, k] == pytest.approx(fake["test_r"][v], abs=1e-6)
+            # TSV floats are repr (exact); the NIfTI map is float32: one rounding, <= u relative
+            assert acc[i, j, k] == pytest.approx(fake["test_r"][v], rel=2.0 ** -24, abs=0)
             assert SPACES[layer[i, j, k] - 1] == ROI_LAYER[fake["roi"][v]]
         else:
             assert np.isnan(acc[i, j, k]) and layer[i, j, k] == 0

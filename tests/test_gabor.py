@@ -13,6 +13,11 @@ from encoding.errors import InputError
 from features.gabor import PRESETS, GaborPyramid, GaborPyramidParams
 from features.luminance import cie_lightness, resize_like_pil
 
+U = 2.0 ** -24  # float32 unit roundoff
+# Two float64 energies less than a float32 ulp apart round to float32s <= 1 ulp (2u) apart; log1p then
+# runs in float32, in ATen's vectorised kernel or its scalar loop for the tail (each <= 2 ulps = 4u).
+LOG1P_OF_FLOAT64_ENERGY = 2 * U + 2 * 4 * U
+
 
 @pytest.fixture(scope="module")
 def photos():
@@ -58,6 +63,9 @@ def test_matches_pymoten_static_pyramid(photos, case):
     got = ours(photos).numpy()
     assert got.shape == expected.shape
     r = _columnwise_r(got, expected)
+    # 0.99 is the project's acceptance criterion against pymoten (bench/bench_gabor.py's target), not a
+    # rounding bound: ours is float32 (L* to ~1e-5, projections), pymoten float64, and log(E + 1e-5) magnifies
+    # that where E ~ 0. A wrong channel table, orientation or luminance drops r far below it.
     assert r.min() >= 0.99, f"worst channel r = {r.min():.4f}"
 
 
@@ -74,7 +82,9 @@ def test_cie_lightness_is_skimage_lab(photos):
     rgb = photos[:4] / 255.0
     expected = np.stack([skimage.color.rgb2lab(im)[..., 0] for im in rgb])
     got = cie_lightness(torch.tensor(rgb, dtype=torch.float64)).numpy()
-    np.testing.assert_allclose(got, expected, atol=1e-6)
+    # both float64, the same formulas: f = Y^(1/3) within ~8 ulps each way (pow 2.4, the 3-term Y, pow vs
+    # cbrt), times L* = 116 f - 16
+    np.testing.assert_allclose(got, expected, rtol=0, atol=116 * 16 * 2.0 ** -52)
 
 
 def _gratings(pyramid, freqs, thetas, phase=0.0):
@@ -114,7 +124,9 @@ def test_energy_is_invariant_to_grating_phase():
             centre = np.flatnonzero((ch.spatial_freq == f) & (ch.orientation == theta)
                                     & np.isclose(ch.centerh, 0.5) & np.isclose(ch.centerv, 0.5))
             matched = energy[:, k, centre[0]]
-            # sin and cos alone swing between 0 and their peak with the phase; their energy must not
+            # sin and cos alone swing between 0 and their peak with the phase; their energy must not. The
+            # 0.001 mask and the pixel grid leave a float64 pair's energy varying by <= 1.8e-4 here; float32
+            # adds <= 2 gamma(4096) x (sum|k x| / E <= 1.41 for a matched grating) = 6.9e-4: <= 8.7e-4
             assert matched.max() / matched.min() - 1 < 1e-3, (f, theta, matched)
 
 
@@ -132,10 +144,13 @@ def test_batches_equal_one_by_one(photos):
     images = photos[:5, :, :120]  # non-square input: resized, never cropped
     # float64 projections, so that what is compared is the batching, not float32 rounding
     # (in float32 a low-energy channel is a small difference of large sums: ~1e-4 relative).
+    # L* is elementwise, the same whatever the batch. The batch size changes only the float64 GEMM's
+    # order: <= 2 gamma_64(4096) sum|k L| <= 5e-9 of E (sum|k L| / E <= 5.3e3 on these photos), under
+    # a float32 ulp, so the outputs differ by LOG1P_OF_FLOAT64_ENERGY at most.
     pyramid = GaborPyramid.from_preset("small", batch_size=2, dtype=torch.float64)
     batched = pyramid(images).numpy()
     single = np.concatenate([pyramid(images[k:k + 1]).numpy() for k in range(5)])
-    np.testing.assert_allclose(batched, single, rtol=1e-6, atol=0)
+    np.testing.assert_allclose(batched, single, rtol=LOG1P_OF_FLOAT64_ENERGY, atol=0)
     assert batched.dtype == np.float32 and batched.shape == (5, pyramid.n_channels)
 
 
@@ -143,12 +158,26 @@ def test_dense_and_patch_projections_agree(photos):
     params = GaborPyramidParams(spatial_frequencies=(0, 1, 2, 4, 8, 16), orientations=(0, 120),
                                 grid="frequency")
     outputs = {m: GaborPyramid(params, (64, 64), method=m)(photos[:4]).numpy() for m in ("dense", "patches", "auto")}
-    np.testing.assert_allclose(outputs["patches"], outputs["dense"], rtol=1e-4, atol=1e-4)
-    np.testing.assert_allclose(outputs["auto"], outputs["dense"], rtol=1e-4, atol=1e-4)
+    # float32, as run: a GEMM over 4096 pixels against batched window products (window pixels outside
+    # the image read zeros, which add exactly). No worst-case bound is useful (sum|k L| / E reaches 1.2e4);
+    # in the sqrt(n) u model each E errs by <= 64u sum|k L|, and sum|k L| / (1 + E) <= 1340 on these
+    # photos, so log1p(E) differs by <= 2 x 64u x 1340 = 1.0e-2.
+    float32_bound = 2 * 64 * U * 1340
+    np.testing.assert_allclose(outputs["patches"], outputs["dense"], rtol=0, atol=float32_bound)
+    np.testing.assert_allclose(outputs["auto"], outputs["dense"], rtol=0, atol=float32_bound)
+    # The same in float64 compares the windows themselves: both sums err by <= gamma_64(4096) x 1.2e4 =
+    # 5.6e-9 of E, under a float32 ulp, so the outputs differ by LOG1P_OF_FLOAT64_ENERGY at most.
+    exact = {m: GaborPyramid(params, (64, 64), method=m, dtype=torch.float64)(photos[:4]).numpy()
+             for m in ("dense", "patches", "auto")}
+    np.testing.assert_allclose(exact["patches"], exact["dense"], rtol=LOG1P_OF_FLOAT64_ENERGY, atol=0)
+    np.testing.assert_allclose(exact["auto"], exact["dense"], rtol=LOG1P_OF_FLOAT64_ENERGY, atol=0)
 
 
 def test_bfloat16_projection_agrees_with_float32(photos):
-    """bf16 is offered only because every channel keeps r >= 0.99 with the float32 result."""
+    """bf16 is offered only because every channel keeps r >= 0.99 with the float32 result.
+
+    bfloat16 is not IEEE float32 (8-bit significand): 0.99 is the acceptance criterion, not a rounding bound.
+    """
     exact = GaborPyramid.from_preset("small")(photos).numpy()
     fast = GaborPyramid.from_preset("small", dtype=torch.bfloat16)(photos).numpy()
     assert _columnwise_r(fast.astype(np.float64), exact).min() >= 0.99

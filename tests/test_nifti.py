@@ -87,7 +87,7 @@ def test_round_trip_responses_are_the_betas_at_mask_voxels(inputs, tmp_path):
     assert study.responses_train.dtype == np.float32 and study.responses_test.shape == (3, 3, len(ijk))
     np.testing.assert_array_equal(study.stimuli_train, np.load(paths["stimuli_train"]))
     np.testing.assert_array_equal(np.asarray(study.mask.dataobj) != 0, union)
-    np.testing.assert_allclose(study.mask.affine, AFFINE)
+    np.testing.assert_allclose(study.mask.affine, AFFINE, rtol=2.0 ** -24, atol=0)  # the header's float32 sform
     # flatmap: one distinct cell per voxel
     assert len({(x, y) for x, y in zip(study.voxels["x"], study.voxels["y"])}) == len(ijk)
 
@@ -113,7 +113,7 @@ def test_maps_written_back_sit_at_their_ijk(inputs, tmp_path):
     values = np.arange(1, study.n_voxels + 1, dtype=float) * 0.5
     write_volume(values, study, tmp_path / "map.nii.gz", fill=-1.0)
     image = nib.load(tmp_path / "map.nii.gz")
-    np.testing.assert_allclose(image.affine, AFFINE)
+    np.testing.assert_allclose(image.affine, AFFINE, rtol=2.0 ** -24, atol=0)  # NIfTI stores the sform in float32
     volume = np.asarray(image.dataobj)
     assert volume.shape == SHAPE
     for v in range(study.n_voxels):

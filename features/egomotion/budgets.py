@@ -79,7 +79,7 @@ BUDGETS = {
         batch_size=125,
         lr=3e-4,
         finetune_iterations=4000,
-        finetune_batch=128,
+        finetune_batch=125,
         finetune_lr=1e-3,
         natural_iterations=40_000,
         natural_batch=125,
@@ -91,15 +91,78 @@ BUDGETS = {
 }
 
 
-def get_budget(name: str, **overrides) -> Budget:
-    """A named budget with some fields replaced (``None`` values are ignored)."""
+@dataclass(frozen=True)
+class Protocol:
+    """How the networks are trained: optimizer, learning rates, batches and schedules.
+
+    ``None`` fields take the budget's value. ``tuned`` is this package's
+    (Adam, tuned on MNIST); ``seed`` is the seed's Caffe protocol (Ch. 2.2.4):
+    40K iterations of 125 pairs at an initial learning rate of 0.01, halved
+    every 10K iterations (every quarter of a shorter budget: the same shape),
+    finetuning for 4K iterations at a constant 0.01 (batch 125: "50 epochs for
+    the 10K labelled examples"). The seed does not name its solver's momentum
+    and weight decay; Caffe's usual 0.9 and 5e-4 are assumed.
+    """
+
+    name: str
+    optimizer: str  # "adam" | "sgd" (train.make_optimizer)
+    schedule: str  # pretraining: "warmup-step" (train.step_lr) | "halving" (train.halving_lr)
+    finetune_schedule: str  # "warmup-step" | "constant"
+    lr: float | None = None
+    batch_size: int | None = None
+    finetune_lr: float | None = None
+    finetune_batch: int | None = None
+    note: str = ""
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+PROTOCOLS = {
+    "tuned": Protocol("tuned", "adam", "warmup-step", "warmup-step",
+                      note="Adam at the budget's learning rates; 5% linear warm-up, then constant, /10 for the last "
+                           "quarter (tuned on MNIST: docs/egomotion_quick_mnist)"),
+    "seed": Protocol("seed", "sgd", "halving", "constant", lr=0.01, batch_size=125, finetune_lr=0.01,
+                     finetune_batch=125,
+                     note="the seed's: SGD, lr 0.01 halved every quarter of the iterations (10K of 40K), batch 125; "
+                          "finetuning at a constant 0.01, batch 125; momentum 0.9 and weight decay 5e-4 assumed "
+                          "(Caffe's usual solver; the seed does not say)"),
+}
+
+
+def get_protocol(name: str) -> Protocol:
+    if name not in PROTOCOLS:
+        raise InputError(f"unknown protocol {name!r} (choose from {', '.join(PROTOCOLS)})")
+    return PROTOCOLS[name]
+
+
+def apply_protocol(budget: Budget, protocol: Protocol) -> Budget:
+    """The budget with the protocol's learning rates and batch sizes (digit pretraining and finetuning).
+
+    A budget is a number of pairs (and of labelled examples): a protocol with
+    another batch size runs as many iterations as keep it (paper: 40K x 125 =
+    5M pairs, 4K x 125 finetuning examples, as the seed; quick: 563 x 125 pairs).
+    """
+    changes = {k: v for k, v in (("lr", protocol.lr), ("finetune_lr", protocol.finetune_lr)) if v is not None}
+    if protocol.batch_size is not None:
+        changes.update(batch_size=protocol.batch_size, iterations=max(1, round(budget.pairs / protocol.batch_size)))
+    if protocol.finetune_batch is not None:
+        examples = budget.finetune_iterations * budget.finetune_batch
+        changes.update(finetune_batch=protocol.finetune_batch,
+                       finetune_iterations=max(1, round(examples / protocol.finetune_batch)))
+    return replace(budget, **changes)
+
+
+def get_budget(name: str, protocol: Protocol | None = None, **overrides) -> Budget:
+    """A named budget under ``protocol`` (its rates and batches), with some fields replaced (``None`` ignored)."""
     if name not in BUDGETS:
         raise InputError(f"unknown budget {name!r} (choose from {', '.join(BUDGETS)})")
     changes = {k: v for k, v in overrides.items() if v is not None}
     bad = [k for k, v in changes.items() if isinstance(v, (int, float)) and not isinstance(v, bool) and v <= 0]
     if bad:
         raise InputError(f"budget values must be positive: {', '.join(bad)}")
-    return replace(BUDGETS[name], **changes)
+    base = BUDGETS[name] if protocol is None else apply_protocol(BUDGETS[name], protocol)
+    return replace(base, **changes)
 
 
 def run_precision(budget: Budget, device: str, fast: bool | None = None, dtype: str | None = None) -> FastPath:

@@ -23,7 +23,7 @@ from pathlib import Path
 
 from encoding.errors import InputError
 
-from .budgets import BUDGETS
+from .budgets import BUDGETS, PROTOCOLS
 
 PROG = "p2v egomotion"
 
@@ -54,6 +54,12 @@ def _common(p: argparse.ArgumentParser, out_help: str) -> None:
 
 def _budget_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--budget", default="quick", choices=sorted(BUDGETS), help="quick (minutes on 2 cores) or paper (the seed's 40K iterations)")
+    p.add_argument("--protocol", default="tuned", choices=sorted(PROTOCOLS),
+                   help="tuned (Adam, tuned on MNIST; the default) or seed (the seed's SGD, lr 0.01 halved every "
+                        "quarter, batch 125, finetuning at a constant 0.01)")
+    p.add_argument("--checkpoint-seconds", type=float, default=120.0,
+                   help="save the training state this often (default 120); the same command run again on an "
+                        "unfinished --out continues from it")
 
 
 def _digit_data_args(p: argparse.ArgumentParser) -> None:

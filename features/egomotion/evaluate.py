@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import asdict, dataclass
+from typing import Callable, Mapping
 
 import numpy as np
 import torch
@@ -21,7 +22,7 @@ from encoding.hardware import EXACT, FastPath
 
 from .networks import DIGIT_SIZE, Classifier, FINETUNE_TOP, digit_bcnn, finetune_classifier, normalize_digits
 from .notation import build_network
-from .train import autocast, seeded, step_lr, to_memory_format, to_precision_layout
+from .train import SCHEDULES, autocast, make_optimizer, seeded, to_memory_format, to_precision_layout
 
 N_CLASSES = 10
 
@@ -37,6 +38,7 @@ class FinetuneRun:
     n_test: int
     seconds: float
     iterations: int
+    train_error: float = float("nan")  # on its own labelled digits: does the finetuning fit them?
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -73,13 +75,32 @@ def extract_features(
     return torch.cat(out) if out else torch.zeros((0, 0))
 
 
-def _train_classifier(model, batch_fn, n: int, iterations: int, batch_size: int, lr: float, generator, device, precision):
+@dataclass
+class Training:
+    """How a classifier is trained: iterations, batch, learning rate, optimizer and schedule (train.SCHEDULES)."""
+
+    iterations: int
+    batch_size: int
+    lr: float
+    optimizer: str = "adam"
+    schedule: str = "warmup-step"
+
+
+@dataclass
+class Errors:
+    test: float
+    train: float
+
+
+def _train_classifier(model, batch_fn, n: int, training: Training, generator, device, precision):
     params = [p for p in model.parameters() if p.requires_grad]
-    optimizer = torch.optim.Adam(params, lr=lr)
+    optimizer = make_optimizer(params, training.lr, training.optimizer)
+    schedule = SCHEDULES[training.schedule]
     model.train()
-    bs = min(batch_size, n)
+    bs = min(training.batch_size, n)
+    iterations, lr = training.iterations, training.lr
     for it in range(iterations):
-        step_lr(optimizer, lr, it, iterations)
+        schedule(optimizer, lr, it, iterations)
         idx = torch.randint(0, n, (bs,), generator=generator)
         x, y = batch_fn(idx)
         with autocast(device, precision):
@@ -101,9 +122,9 @@ def _error(predict, n_test: int, labels: torch.Tensor, batch_size: int = 1000) -
 
 def finetune_frozen(
     train_features: torch.Tensor, train_labels: np.ndarray, test_features: torch.Tensor, test_labels: np.ndarray,
-    iterations: int, batch_size: int, lr: float, seed: int, device: str = "cpu",
-) -> float:
-    """Train ``F500-D-Op`` on frozen BCNN features; return the test error rate."""
+    training: Training, seed: int, device: str = "cpu",
+) -> Errors:
+    """Train ``F500-D-Op`` on frozen BCNN features; return the test and training error rates."""
     y = torch.as_tensor(train_labels, dtype=torch.long)
     yt = torch.as_tensor(test_labels, dtype=torch.long)
     generator = torch.Generator().manual_seed(seed)
@@ -111,19 +132,17 @@ def finetune_frozen(
         top = build_network(FINETUNE_TOP, (train_features.shape[1],), heads={"label": N_CLASSES})
         model = Classifier(torch.nn.Identity(), top).to(device)
         xs = train_features.to(device)
-        _train_classifier(
-            model, lambda idx: (xs[idx.to(device)], y[idx].to(device)), len(y), iterations, batch_size, lr,
-            generator, device, EXACT,
-        )
+        _train_classifier(model, lambda idx: (xs[idx.to(device)], y[idx].to(device)), len(y), training, generator,
+                          device, EXACT)
         xt = test_features.to(device)
-        return _error(lambda i, j: model(xt[i:j]), len(yt), yt)
+        return Errors(_error(lambda i, j: model(xt[i:j]), len(yt), yt), _error(lambda i, j: model(xs[i:j]), len(y), y))
 
 
 def train_scratch(
     train_images: np.ndarray, train_labels: np.ndarray, test_images: np.ndarray, test_labels: np.ndarray,
-    iterations: int, batch_size: int, lr: float, seed: int, device: str = "cpu", precision: FastPath = EXACT,
-) -> float:
-    """Train the whole BCNN-F500-D-Op from random weights; return the test error rate."""
+    training: Training, seed: int, device: str = "cpu", precision: FastPath = EXACT,
+) -> Errors:
+    """Train the whole BCNN-F500-D-Op from random weights; return the test and training error rates."""
     x = normalize_digits(torch.from_numpy(np.ascontiguousarray(train_images))).to(device)
     y = torch.as_tensor(train_labels, dtype=torch.long)
     yt = torch.as_tensor(test_labels, dtype=torch.long)
@@ -131,31 +150,35 @@ def train_scratch(
     with seeded(seed, device):
         model = finetune_classifier(digit_bcnn(), (1, DIGIT_SIZE, DIGIT_SIZE), N_CLASSES).to(device)
         model = to_precision_layout(model, precision)
-        _train_classifier(
-            model, lambda idx: (to_memory_format(x[idx.to(device)], precision), y[idx].to(device)), len(y),
-            iterations, batch_size, lr, generator, device, precision,
-        )
+        _train_classifier(model, lambda idx: (to_memory_format(x[idx.to(device)], precision), y[idx].to(device)),
+                          len(y), training, generator, device, precision)
 
-        def predict(i: int, j: int) -> torch.Tensor:
-            xt = normalize_digits(torch.from_numpy(np.ascontiguousarray(test_images[i:j]))).to(device)
+        def predict(images: np.ndarray, i: int, j: int) -> torch.Tensor:
+            xt = normalize_digits(torch.from_numpy(np.ascontiguousarray(images[i:j]))).to(device)
             with autocast(device, precision):
                 return model(to_memory_format(xt, precision)).float()
 
-        return _error(predict, len(yt), yt)
+        return Errors(_error(lambda i, j: predict(test_images, i, j), len(yt), yt),
+                      _error(lambda i, j: predict(train_images, i, j), len(y), y))
 
 
 def finetune_digits(
     bases: dict[str, torch.nn.Module | None],
     train_images: np.ndarray, train_labels: np.ndarray, test_images: np.ndarray, test_labels: np.ndarray,
-    n_labels: list[int], runs: int = 3, iterations: int = 400, batch_size: int = 64, lr: float = 1e-3,
+    n_labels: list[int], runs: int = 3, training: Training = Training(400, 64, 1e-3),
     seed: int = 0, device: str = "cpu", precision: FastPath = EXACT, progress: bool = True,
+    done: Mapping[tuple[str, int, int], FinetuneRun] | None = None, on_run: Callable[[FinetuneRun], None] | None = None,
 ) -> list[FinetuneRun]:
     """Every method x label budget x run; ``bases[method] = None`` means train from scratch.
 
     Frozen features are divided by their root mean square over the labelled
     pool, one number per method, so a single learning rate suits methods whose
     feature scales differ by orders of magnitude (the slowness margin sets it).
+    Every run is seeded on its own, so a resumed job passes the runs it has in
+    ``done`` (by ``(method, n_labels, run)``) and gets the same table;
+    ``on_run`` is called after each new run (to record it).
     """
+    done = dict(done or {})
     orders = [balanced_order(train_labels, seed + 1000 * r) for r in range(runs)]
     largest = max(n_labels)
     pool = np.unique(np.concatenate([o[:largest] for o in orders]))
@@ -164,34 +187,40 @@ def finetune_digits(
     total = len(bases) * len(n_labels) * runs
     bar = tqdm(total=total, desc="finetune", disable=not progress)
     for method, base in bases.items():
-        if base is not None:
+        todo = [(n, r) for n in n_labels for r in range(runs) if (method, int(n), r) not in done]
+        if base is not None and todo:
             start = time.perf_counter()
-            f_pool = extract_features(base, train_images[pool], device=device, precision=precision, progress=progress, desc=f"features {method}")
-            f_test = extract_features(base, test_images, device=device, precision=precision, progress=progress, desc=f"features {method} (test)")
+            f_pool = extract_features(base, train_images[pool], device=device, precision=precision, progress=progress,
+                                      desc=f"features {method}")
+            f_test = extract_features(base, test_images, device=device, precision=precision, progress=progress,
+                                      desc=f"features {method} (test)")
             rms = float(f_pool.square().mean().sqrt()) or 1.0
             f_pool, f_test = f_pool / rms, f_test / rms
             feature_seconds = (time.perf_counter() - start) / (len(n_labels) * runs)
         for n in n_labels:
             for r in range(runs):
+                if (method, int(n), r) in done:
+                    results.append(done[(method, int(n), r)])
+                    bar.update(1)
+                    continue
                 idx = orders[r][:n]
                 run_seed = seed + 1000 * r + n
                 start = time.perf_counter()
                 if base is None:
-                    err = train_scratch(
-                        train_images[idx], train_labels[idx], test_images, test_labels,
-                        iterations, batch_size, lr, run_seed, device, precision,
-                    )
+                    err = train_scratch(train_images[idx], train_labels[idx], test_images, test_labels, training,
+                                        run_seed, device, precision)
                     extra = 0.0
                 else:
                     rows = torch.as_tensor([where[int(i)] for i in idx])
-                    err = finetune_frozen(
-                        f_pool[rows], train_labels[idx], f_test, test_labels, iterations, batch_size, lr, run_seed, device,
-                    )
+                    err = finetune_frozen(f_pool[rows], train_labels[idx], f_test, test_labels, training, run_seed,
+                                          device)
                     extra = feature_seconds
-                results.append(
-                    FinetuneRun(method, int(n), r, float(err), len(test_labels), time.perf_counter() - start + extra, iterations)
-                )
-                bar.set_postfix(method=method, n=n, error=f"{err:.3f}")
+                result = FinetuneRun(method, int(n), r, float(err.test), len(test_labels),
+                                     time.perf_counter() - start + extra, training.iterations, float(err.train))
+                results.append(result)
+                if on_run is not None:
+                    on_run(result)
+                bar.set_postfix(method=method, n=n, error=f"{err.test:.3f}")
                 bar.update(1)
     bar.close()
     return results

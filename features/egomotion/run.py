@@ -17,17 +17,20 @@ Output folders are written atomically (:func:`encoding.atomic.atomic_directory`)
 """
 from __future__ import annotations
 
+import hashlib
 import math
+import shutil
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from encoding.atomic import atomic_directory, atomic_file
+from encoding.atomic import atomic_directory, atomic_file, resumable_directory
 from encoding.errors import InputError
 
-from .budgets import get_budget, run_precision
+from .budgets import get_budget, get_protocol, run_precision
 from .files import load_state, read_csv, read_json, say, write_csv, write_json
 
 DIGIT_METHODS_ALL = (("egomotion", None), ("sfa", 10.0), ("sfa", 100.0))
@@ -47,9 +50,10 @@ def run_pretrain(a) -> None:
 
 def _pretrain_digits(a) -> None:
     from .mnist import load_digit_data
-    from .train import method_name, pretrain_digits
+    from .train import SCHEDULES, Checkpoints, method_name, pretrain_digits
 
-    budget = get_budget(a.budget, iterations=a.iterations, batch_size=a.batch_size, lr=a.lr)
+    protocol = get_protocol(a.protocol)
+    budget = get_budget(a.budget, protocol, iterations=a.iterations, batch_size=a.batch_size, lr=a.lr)
     precision = run_precision(budget, a.device, a.fast, a.compute_dtype)
     if a.method == "all":
         if a.margin is not None:
@@ -62,26 +66,46 @@ def _pretrain_digits(a) -> None:
     say(f"data: {data.note}")
     say(f"budget: {budget.name}: {budget.iterations} iterations x {budget.batch_size} pairs = {budget.pairs} pairs per method"
         f", device {a.device}")
+    say(f"protocol: {protocol.name}: {protocol.note}")
     say(f"precision: {precision.describe()}")
-    with atomic_directory(a.out, force=a.force) as tmp:
+    settings = {"command": "pretrain", "data": "digits", "data_source": data.source, "methods": names,
+                "budget": budget.to_dict(), "protocol": protocol.name, "precision": precision.to_dict(), "seed": a.seed,
+                "device": str(a.device)}
+    with resumable_directory(a.out, settings, force=a.force) as work:
         for (method, margin), name in zip(methods, names):
+            folder = work / name
+            if (folder / "pretrain.json").is_file():
+                say(f"{name}: done in an earlier run, kept")
+                continue
+            checkpoints = Checkpoints(work / f"{name}.checkpoint.pt", a.checkpoint_seconds)
+            if checkpoints.path.is_file():
+                say(f"{name}: resuming from {checkpoints.path.name}")
             result = pretrain_digits(
                 data.train_images, method, margin, budget.iterations, budget.batch_size, budget.lr,
                 seed=a.seed, device=a.device, precision=precision, progress=not a.quiet,
+                optimizer=protocol.optimizer, schedule=SCHEDULES[protocol.schedule], checkpoints=checkpoints,
             )
-            folder = tmp / name
-            folder.mkdir()
-            torch.save(result.net.base.state_dict(), folder / "bcnn.pt")
-            torch.save(result.net.state_dict(), folder / "siamese.pt")
+            part = work / f".{name}.tmp"
+            shutil.rmtree(part, ignore_errors=True)
+            part.mkdir()
+            torch.save(result.net.base.state_dict(), part / "bcnn.pt")
+            torch.save(result.net.state_dict(), part / "siamese.pt")
             summary = result.summary()
-            summary.update(data_source=data.source, data_note=data.note, budget=budget.to_dict())
-            write_json(folder / "pretrain.json", summary)
+            summary.update(data_source=data.source, data_note=data.note, budget=budget.to_dict(),
+                           protocol=protocol.to_dict())
+            write_json(part / "pretrain.json", summary)
+            part.rename(folder)  # a method is done when its folder is there, whole
+            checkpoints.path.unlink(missing_ok=True)
             final = {k: round(v, 3) for k, v in result.history[-1].items() if k not in ("iteration", "seconds")}
             say(f"pretrained {name}: {result.pairs_seen} pairs in {result.seconds:.0f} s; last {final}")
     say(f"wrote {a.out}")
 
 
 # ----------------------------------------------------------------------------- finetune
+
+
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def _pretrained_folders(path: Path) -> list[tuple[Path, dict]]:
@@ -112,13 +136,16 @@ def run_finetune(a) -> None:
 
 
 def _finetune_digits(a, found) -> None:
-    from .evaluate import finetune_digits
+    from .evaluate import FinetuneRun, Training, finetune_digits
     from .mnist import allowed_budgets, load_digit_data
     from .networks import digit_bcnn
     from .table import METHOD_ORDER
 
-    budget = get_budget(a.budget, finetune_iterations=a.iterations, finetune_batch=a.batch_size, finetune_lr=a.lr)
+    protocol = get_protocol(a.protocol)
+    budget = get_budget(a.budget, protocol, finetune_iterations=a.iterations, finetune_batch=a.batch_size,
+                        finetune_lr=a.lr)
     precision = run_precision(budget, a.device, a.fast, a.compute_dtype)
+    say(f"protocol: {protocol.name}: {protocol.note}")
     say(f"precision: {precision.describe()}")
     data = load_digit_data(a.mnist, a.download)
     say(f"data: {data.note}")
@@ -148,21 +175,42 @@ def _finetune_digits(a, found) -> None:
         pretrain_seconds[info["method"]] = info.get("seconds", math.nan)
     say(f"finetuning {', '.join(bases)} with {n_labels} labels, {a.runs} runs, {budget.finetune_iterations} iterations, "
         f"testing on {len(test_y)} digits")
-    start = time.perf_counter()
-    runs = finetune_digits(
-        bases, data.train_images, data.train_labels, test_x, test_y, n_labels, a.runs, budget.finetune_iterations,
-        budget.finetune_batch, budget.finetune_lr, seed=a.seed, device=a.device, precision=precision, progress=not a.quiet,
-    )
-    seconds = time.perf_counter() - start
-    finetune_seconds = {m: float(sum(r.seconds for r in runs if r.method == m)) for m in bases}
-    with atomic_directory(a.out, force=a.force) as tmp:
-        write_csv(tmp / "finetune.csv", [r.to_dict() for r in runs])
-        write_json(tmp / "finetune.json", {
+    training = Training(budget.finetune_iterations, budget.finetune_batch, budget.finetune_lr, protocol.optimizer,
+                        protocol.finetune_schedule)
+    settings = {"command": "finetune", "data": "digits", "data_source": data.source, "methods": list(bases),
+                "n_labels": n_labels, "runs": a.runs, "n_test": len(test_y), "training": asdict(training),
+                "precision": precision.to_dict(), "seed": a.seed, "pretrained": str(Path(a.pretrained).resolve()),
+                "pretrained_sha256": {m: _sha256(f / "bcnn.pt") for f, i in found for m in [i["method"]]}}
+    with resumable_directory(a.out, settings, force=a.force) as work:
+        progress_file = work / "runs.json"
+        done = {}
+        if progress_file.is_file():
+            done = {(r["method"], r["n_labels"], r["run"]): FinetuneRun(**r) for r in read_json(progress_file)}
+            say(f"resuming: {len(done)} runs done in an earlier run")
+        finished = list(done.values())
+
+        def record(run: FinetuneRun) -> None:
+            finished.append(run)
+            with atomic_file(progress_file) as tmp:
+                write_json(tmp, [r.to_dict() for r in finished])
+
+        start = time.perf_counter()
+        runs = finetune_digits(
+            bases, data.train_images, data.train_labels, test_x, test_y, n_labels, a.runs, training,
+            seed=a.seed, device=a.device, precision=precision, progress=not a.quiet, done=done, on_run=record,
+        )
+        seconds = time.perf_counter() - start + sum(r.seconds for r in done.values())
+        finetune_seconds = {m: float(sum(r.seconds for r in runs if r.method == m)) for m in bases}
+        write_csv(work / "finetune.csv", [r.to_dict() for r in runs])
+        write_json(work / "finetune.json", {
             "data": "digits", "data_source": data.source, "notes": notes, "n_labels": n_labels, "skipped_n_labels": skipped,
-            "runs": a.runs, "n_test": len(test_y), "budget": budget.to_dict(), "precision": precision.to_dict(), "seed": a.seed,
-            "pretrained": str(a.pretrained), "pretrain_seconds": pretrain_seconds, "finetune_seconds": finetune_seconds,
-            "seconds": seconds,
+            "runs": a.runs, "n_test": len(test_y), "budget": budget.to_dict(), "protocol": protocol.to_dict(),
+            "training": asdict(training), "precision": precision.to_dict(), "seed": a.seed,
+            "pretrained": str(a.pretrained), "pretrain_seconds": pretrain_seconds,
+            "pretrain_protocol": {i["method"]: (i.get("protocol") or {}).get("name", "tuned") for _, i in found},
+            "finetune_seconds": finetune_seconds, "seconds": seconds,
         })
+        progress_file.unlink()
     for m in bases:
         errs = {n: np.mean([r.error for r in runs if r.method == m and r.n_labels == n]) for n in n_labels}
         say(f"{m:>10}: " + "  ".join(f"{n}: {100 * e:.1f}%" for n, e in errs.items()))
@@ -179,7 +227,11 @@ def run_table(finetune: Path, out: Path, force: bool = False) -> None:
     info = read_json(finetune / "finetune.json")
     with atomic_directory(out, force=force) as tmp:
         if info.get("data") == "digits":
-            rows = aggregate(read_csv(finetune / "finetune.csv"))
+            finetuned = (info.get("protocol") or {}).get("name", "tuned")
+            pretrained = info.get("pretrain_protocol") or {}
+            rows = aggregate(read_csv(finetune / "finetune.csv"),
+                             {m: f"{pretrained.get(m, '-') if m != 'scratch' else '-'}/{finetuned}"
+                              for m in info["finetune_seconds"]})
             runtime = {m: info["pretrain_seconds"].get(m, 0.0) + s for m, s in info["finetune_seconds"].items()}
             total = sum(runtime.values())
             notes = list(info.get("notes", [])) + [

@@ -9,10 +9,11 @@ Finetuning probes each conv layer with linear classifiers (Table 2.2 analogue).
 from __future__ import annotations
 
 import json
+import shutil
 
 import torch
 
-from encoding.atomic import atomic_directory
+from encoding.atomic import atomic_directory, resumable_directory
 from encoding.errors import InputError
 
 from .budgets import get_budget, run_precision
@@ -33,15 +34,13 @@ def _split_natural(budget, seed: int):
 
 
 def pretrain_natural_command(a) -> None:
-    from features.caffenet import CaffeNet
-
     from .camera import CameraRanges
-    from .evaluate_natural import transformation_accuracy
-    from .table import format_transformation_table
-    from .train import pretrain_natural, seeded
+    from .train import Checkpoints, pretrain_natural
 
     if a.method != "egomotion":
         raise InputError("natural images support --method egomotion only (slowness baselines are for digits)")
+    if a.protocol != "tuned":
+        raise InputError("--protocol seed is the seed's MNIST protocol (Ch. 2.2.4); natural images train with tuned")
     budget = get_budget(a.budget, natural_iterations=a.iterations, natural_batch=a.batch_size, natural_lr=a.lr,
                         crop_size=a.crop_size, natural_images=a.n_images, image_size=a.image_size)
     if budget.crop_size < 67:
@@ -53,10 +52,31 @@ def pretrain_natural_command(a) -> None:
         f"crops {budget.crop_size}px, device {a.device}")
     say(f"precision: {precision.describe()}")
     ranges = CameraRanges()
-    result = pretrain_natural(
-        train.images, budget.crop_size, budget.natural_iterations, budget.natural_batch, budget.natural_lr,
-        seed=a.seed, device=a.device, precision=precision, ranges=ranges, progress=not a.quiet,
-    )
+    settings = {"command": "pretrain", "data": "natural", "data_source": train.source, "budget": budget.to_dict(),
+                "precision": precision.to_dict(), "seed": a.seed, "device": str(a.device),
+                "heldout_pairs": a.heldout_pairs}
+    # one method: the finished files are written below, in the same folder as the checkpoint
+    with resumable_directory(a.out, settings, force=a.force) as work:
+        checkpoints = Checkpoints(work / "egomotion.checkpoint.pt", a.checkpoint_seconds)
+        if checkpoints.path.is_file():
+            say(f"egomotion: resuming from {checkpoints.path.name}")
+        result = pretrain_natural(
+            train.images, budget.crop_size, budget.natural_iterations, budget.natural_batch, budget.natural_lr,
+            seed=a.seed, device=a.device, precision=precision, ranges=ranges, progress=not a.quiet,
+            checkpoints=checkpoints,
+        )
+        _write_natural_pretraining(a, work, result, budget, train, heldout, ranges, precision)
+        checkpoints.path.unlink(missing_ok=True)
+    say(f"wrote {a.out}")
+
+
+def _write_natural_pretraining(a, work, result, budget, train, heldout, ranges, precision) -> None:
+    from features.caffenet import CaffeNet
+
+    from .evaluate_natural import transformation_accuracy
+    from .table import format_transformation_table
+    from .train import seeded
+
     accuracy = transformation_accuracy(result.net, heldout.images, budget.crop_size, a.heldout_pairs, a.seed + 7,
                                        ranges, device=a.device, precision=precision)
     say(format_transformation_table(accuracy, ranges.bins, a.heldout_pairs))
@@ -75,20 +95,19 @@ def pretrain_natural_command(a) -> None:
         "budget": budget.to_dict(),
         "seconds": round(result.seconds, 1),
     }
-    with atomic_directory(a.out, force=a.force) as tmp:
-        folder = tmp / "egomotion"
-        folder.mkdir()
-        torch.save(full.state_dict(), folder / "caffenet.pt")
-        torch.save(result.net.state_dict(), folder / "siamese.pt")
-        write_json(folder / "caffenet.json", sidecar)
-        summary = result.summary()
-        summary.update(data_source=train.source, data_note=train.note, heldout_note=heldout.note, budget=budget.to_dict(),
-                       heldout_transformation_accuracy=accuracy, heldout_pairs=a.heldout_pairs, chance=1 / ranges.bins)
-        write_json(folder / "pretrain.json", summary)
-        write_csv(folder / "transformation_accuracy.csv",
-                   [{"dimension": k, "accuracy": v, "chance": 1 / ranges.bins, "pairs": a.heldout_pairs} for k, v in accuracy.items()])
+    folder = work / "egomotion"
+    shutil.rmtree(folder, ignore_errors=True)  # a run killed while writing it wrote part of it
+    folder.mkdir()
+    torch.save(full.state_dict(), folder / "caffenet.pt")
+    torch.save(result.net.state_dict(), folder / "siamese.pt")
+    write_json(folder / "caffenet.json", sidecar)
+    summary = result.summary()
+    summary.update(data_source=train.source, data_note=train.note, heldout_note=heldout.note, budget=budget.to_dict(),
+                   heldout_transformation_accuracy=accuracy, heldout_pairs=a.heldout_pairs, chance=1 / ranges.bins)
+    write_json(folder / "pretrain.json", summary)
+    write_csv(folder / "transformation_accuracy.csv",
+              [{"dimension": k, "accuracy": v, "chance": 1 / ranges.bins, "pairs": a.heldout_pairs} for k, v in accuracy.items()])
     say("caffenet.json: " + json.dumps({k: sidecar[k] for k in ("trained", "untrained", "train_input")}, indent=1))
-    say(f"wrote {a.out}")
 
 
 def finetune_natural_command(a, found) -> None:

@@ -2,12 +2,12 @@
 
 ``table.csv`` (contract of ``p2v egomotion table``): one row per method and
 label budget, columns ``method``, ``n_labels``, ``error_mean``, ``error_sd``
-(sample sd over runs; NaN for a single run), ``runs``.
+(sample sd over runs; NaN for a single run), ``runs``, then ``protocol``
+(``<pretraining>/<finetuning>``, ``-`` for scratch's pretraining) and
+``train_error_mean`` (on the run's own labelled digits).
 
-The seed's own numbers belong beside ours, but they could not be retrieved
-with this project's search tool (the paper's table is not in its stored
-copies), so :data:`SEED_DIGIT_ERRORS` holds none and the table prints "n/a"
-for them rather than numbers from memory.
+:data:`SEED_DIGIT_ERRORS` holds the seed's Table 2.1 (Ch. 2, "averaged across
+3 runs"), printed beside ours.
 """
 from __future__ import annotations
 
@@ -25,14 +25,16 @@ METHOD_LABELS = {
     "sfa_m100": "SFA (m=100)",
     "egomotion": "Egomotion",
 }
-TABLE_COLUMNS = ("method", "n_labels", "error_mean", "error_sd", "runs")
+TABLE_COLUMNS = ("method", "n_labels", "error_mean", "error_sd", "runs", "protocol", "train_error_mean")
 
-#: The seed's reported MNIST error rates, {method: {n_labels: percent}}; empty: not retrieved (see module doc).
-SEED_DIGIT_ERRORS: dict[str, dict[int, float]] = {}
-SEED_NOTE = (
-    "seed's numbers: n/a (Agrawal et al. 2015, Table 1 / thesis Table 2.1, could not be retrieved with the "
-    "search tool; not filled in from memory)"
-)
+#: The seed's Table 2.1, MNIST test error (%) by method and label budget.
+SEED_DIGIT_ERRORS: dict[str, dict[int, float]] = {
+    "scratch": {100: 20.1, 300: 8.3, 1000: 4.5, 10000: 1.6},
+    "sfa_m10": {100: 11.2, 300: 6.4, 1000: 3.5, 10000: 2.1},
+    "sfa_m100": {100: 11.9, 300: 6.4, 1000: 4.8, 10000: 4.7},
+    "egomotion": {100: 8.7, 300: 3.6, 1000: 2.0, 10000: 0.9},
+}
+SEED_NOTE = "seed's numbers: thesis Table 2.1 (Agrawal et al. 2015), 5M pretraining pairs, SGD, mean of 3 runs"
 
 
 @dataclass
@@ -44,6 +46,8 @@ class TableRow:
     error_mean: float
     error_sd: float
     runs: int
+    protocol: str = ""
+    train_error_mean: float = math.nan
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -53,16 +57,18 @@ def _order(method: str) -> tuple[int, str]:
     return (METHOD_ORDER.index(method) if method in METHOD_ORDER else len(METHOD_ORDER), method)
 
 
-def aggregate(runs: list[dict]) -> list[TableRow]:
-    """Per (method, n_labels): mean and sample sd of ``error`` over runs."""
-    groups: dict[tuple[str, int], list[float]] = {}
+def aggregate(runs: list[dict], protocols: dict[str, str] | None = None) -> list[TableRow]:
+    """Per (method, n_labels): mean and sample sd of ``error`` over runs; ``protocols[method]`` labels the rows."""
+    groups: dict[tuple[str, int], list[dict]] = {}
     for r in runs:
-        groups.setdefault((str(r["method"]), int(r["n_labels"])), []).append(float(r["error"]))
+        groups.setdefault((str(r["method"]), int(r["n_labels"])), []).append(r)
     rows = []
-    for (method, n), errors in sorted(groups.items(), key=lambda kv: (_order(kv[0][0]), kv[0][1])):
-        e = np.asarray(errors)
+    for (method, n), group in sorted(groups.items(), key=lambda kv: (_order(kv[0][0]), kv[0][1])):
+        e = np.asarray([float(r["error"]) for r in group])
+        train = [float(r.get("train_error") or math.nan) for r in group]
         sd = float(e.std(ddof=1)) if len(e) > 1 else math.nan
-        rows.append(TableRow(method, n, float(e.mean()), sd, len(e)))
+        rows.append(TableRow(method, n, float(e.mean()), sd, len(e), (protocols or {}).get(method, ""),
+                             float(np.mean(train))))
     return rows
 
 
@@ -77,7 +83,8 @@ def write_table_csv(rows: list[TableRow], path: str | Path) -> None:
 def read_table_csv(path: str | Path) -> list[TableRow]:
     with open(path, newline="") as fh:
         return [
-            TableRow(r["method"], int(r["n_labels"]), float(r["error_mean"]), float(r["error_sd"]), int(r["runs"]))
+            TableRow(r["method"], int(r["n_labels"]), float(r["error_mean"]), float(r["error_sd"]), int(r["runs"]),
+                     r.get("protocol", ""), float(r.get("train_error_mean") or math.nan))
             for r in csv.DictReader(fh)
         ]
 
@@ -92,10 +99,12 @@ def format_digit_table(rows: list[TableRow], runtime: dict[str, float] | None = 
     budgets = sorted({r.n_labels for r in rows})
     methods = sorted({r.method for r in rows}, key=_order)
     cell = {(r.method, r.n_labels): r for r in rows}
-    header = ["Method"] + [f"{n} labels" for n in budgets] + (["runtime (s)"] if runtime else [])
+    protocols = {r.method: r.protocol for r in rows if r.protocol}
+    header = (["Method"] + (["protocol"] if protocols else []) + [f"{n} labels" for n in budgets]
+              + (["runtime (s)"] if runtime else []))
     lines = []
     for m in methods:
-        cells = [METHOD_LABELS.get(m, m)]
+        cells = [METHOD_LABELS.get(m, m)] + ([protocols.get(m, "")] if protocols else [])
         for n in budgets:
             r = cell.get((m, n))
             if r is None:
@@ -110,6 +119,12 @@ def format_digit_table(rows: list[TableRow], runtime: dict[str, float] | None = 
     fmt = lambda row: "  ".join(str(c).ljust(w) for c, w in zip(row, widths))  # noqa: E731
     out = ["MNIST test error (%) after finetuning BCNN-F500-D-Op, mean ± sd over runs (seed's value in brackets)"]
     out += [fmt(header), fmt(["-" * w for w in widths])] + [fmt(r) for r in lines]
+    fits = [f"{METHOD_LABELS.get(r.method, r.method)} {r.n_labels}: {100 * r.train_error_mean:.1f}%"
+            for r in rows if not math.isnan(r.train_error_mean)]
+    if fits:
+        notes = [*notes, "training error on the labelled digits (mean over runs): " + ", ".join(fits)]
+    if protocols:
+        notes = [*notes, "protocol = pretraining/finetuning: seed (SGD, the seed's schedule) or tuned (Adam)"]
     out += [f"note: {n}" for n in [SEED_NOTE, *notes]]
     return "\n".join(out)
 

@@ -9,12 +9,14 @@ from __future__ import annotations
 import contextlib
 import time
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Callable, Iterator
 
 import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from encoding.atomic import atomic_file
 from encoding.errors import InputError
 from encoding.hardware import EXACT, FastPath
 
@@ -96,6 +98,21 @@ def step_lr(optimizer: torch.optim.Optimizer, base_lr: float, iteration: int, it
         group["lr"] = lr
 
 
+def halving_lr(optimizer: torch.optim.Optimizer, base_lr: float, iteration: int, iterations: int) -> None:
+    """The seed's schedule: ``base_lr`` halved after every quarter of the run (every 10K of 40K iterations)."""
+    lr = base_lr * 0.5 ** (iteration // max(1, iterations // 4))
+    for group in optimizer.param_groups:
+        group["lr"] = lr
+
+
+def constant_lr(optimizer: torch.optim.Optimizer, base_lr: float, iteration: int, iterations: int) -> None:
+    for group in optimizer.param_groups:
+        group["lr"] = base_lr
+
+
+SCHEDULES = {"warmup-step": step_lr, "halving": halving_lr, "constant": constant_lr}
+
+
 def make_optimizer(params, lr: float, name: str = "adam") -> torch.optim.Optimizer:
     """``adam``, or ``sgd``: momentum 0.9 and weight decay 5e-4, as the seed's Caffe solvers."""
     if name == "adam":
@@ -103,6 +120,40 @@ def make_optimizer(params, lr: float, name: str = "adam") -> torch.optim.Optimiz
     if name == "sgd":
         return torch.optim.SGD(params, lr=lr, momentum=0.9, weight_decay=5e-4)
     raise InputError(f"unknown optimizer {name!r} (adam or sgd)")
+
+
+@dataclass
+class Checkpoints:
+    """Where a training loop saves its whole state, and how often (wall-clock seconds; 0: every iteration).
+
+    The state is the weights, the optimizer's moments, every random generator
+    (torch's, which dropout draws from, and the pair generators), the
+    iteration, the curve so far and the metrics of the unfinished log window,
+    written atomically. A loop that finds the file continues from it, and ends
+    with the weights an uninterrupted run ends with, bit for bit on the CPU in
+    float32 (tested); under bf16 autocast too on the same machine, since the
+    same kernels see the same inputs. ``on_save(iteration)`` is called after
+    each save (tests kill the run there).
+    """
+
+    path: Path
+    every_seconds: float = 120.0
+    on_save: Callable[[int], None] | None = None
+
+
+def _rng_state(generators, device) -> dict:
+    state = {"torch": torch.get_rng_state(), "generators": [g.get_state() for g in generators]}
+    if torch.device(device).type == "cuda":
+        state["cuda"] = torch.cuda.get_rng_state(torch.device(device))
+    return state
+
+
+def _set_rng_state(state: dict, generators, device) -> None:
+    torch.set_rng_state(state["torch"])
+    for g, s in zip(generators, state["generators"], strict=True):
+        g.set_state(s)
+    if "cuda" in state:
+        torch.cuda.set_rng_state(state["cuda"], torch.device(device))
 
 
 def train_loop(
@@ -114,17 +165,36 @@ def train_loop(
     log_every: int = 50,
     progress: bool = True,
     optimizer_name: str = "adam",
+    checkpoints: Checkpoints | None = None,
+    generators: tuple[torch.Generator, ...] = (),
+    device: str | torch.device = "cpu",
+    schedule: Callable | None = None,
 ) -> list[dict]:
-    """Minimise ``step(iteration) -> (loss, metrics)``; returns windowed means every ``log_every``."""
+    """Minimise ``step(iteration) -> (loss, metrics)``; returns windowed means every ``log_every``.
+
+    ``generators`` are the random generators ``step`` draws from (saved with
+    the ``checkpoints``); ``schedule(optimizer, lr, iteration, iterations)``
+    sets the learning rate (default :func:`step_lr`).
+    """
+    schedule = schedule or step_lr
     params = [p for p in net.parameters() if p.requires_grad]
     optimizer = make_optimizer(params, lr, optimizer_name)
     history: list[dict] = []
     window: list[dict] = []
-    start = time.perf_counter()
-    bar = tqdm(range(iterations), desc=desc, disable=not progress, mininterval=2.0)
+    first, before = 0, 0.0  # iterations and seconds of the run this one continues
+    if checkpoints is not None and checkpoints.path.is_file():
+        saved = torch.load(checkpoints.path, map_location=device, weights_only=False)
+        net.load_state_dict(saved["net"])
+        optimizer.load_state_dict(saved["optimizer"])
+        _set_rng_state(saved["rng"], generators, device)
+        first, history, window, before = saved["iteration"], saved["history"], saved["window"], saved["seconds"]
+    start = time.perf_counter() - before
+    last_save = time.perf_counter()
+    bar = tqdm(range(first, iterations), desc=desc, disable=not progress, mininterval=2.0, initial=first,
+               total=iterations)
     net.train()
     for it in bar:
-        step_lr(optimizer, lr, it, iterations)
+        schedule(optimizer, lr, it, iterations)
         loss, metrics = step(it)
         if not torch.isfinite(loss):
             raise FloatingPointError(f"{desc}: loss became {loss.item()} at iteration {it}")
@@ -138,6 +208,15 @@ def train_loop(
             history.append(row)
             bar.set_postfix({k: f"{v:.3g}" for k, v in row.items() if k not in ("iteration", "seconds")})
             window = []
+        if checkpoints is not None and it + 1 < iterations and time.perf_counter() - last_save >= checkpoints.every_seconds:
+            state = {"iteration": it + 1, "net": net.state_dict(), "optimizer": optimizer.state_dict(),
+                     "rng": _rng_state(generators, device), "history": history, "window": window,
+                     "seconds": time.perf_counter() - start}
+            with atomic_file(checkpoints.path) as tmp:
+                torch.save(state, tmp)
+            last_save = time.perf_counter()
+            if checkpoints.on_save is not None:
+                checkpoints.on_save(it + 1)
     return history
 
 
@@ -159,6 +238,8 @@ def pretrain_digits(
     log_every: int = 50,
     progress: bool = True,
     optimizer: str = "adam",
+    checkpoints: Checkpoints | None = None,
+    schedule: Callable | None = None,
 ) -> PretrainResult:
     """Train the digit BCNN on pairs of ``images`` (uint8 (N, 28, 28), labels unused).
 
@@ -195,13 +276,15 @@ def pretrain_digits(
                 return contrastive_loss(fa, fb, close, margin), metrics
 
         start = time.perf_counter()
-        history = train_loop(net, step, iterations, lr, f"pretrain {name}", log_every, progress, optimizer)
+        history = train_loop(net, step, iterations, lr, f"pretrain {name}", log_every, progress, optimizer,
+                             checkpoints, (generator,), device, schedule)
         seconds = time.perf_counter() - start
     net = net.to(memory_format=torch.contiguous_format).eval()
     config = {
         "method": method, "margin": margin, "iterations": iterations, "batch_size": batch_size, "lr": lr,
         "seed": seed, "device": str(device), "precision": precision.to_dict(), "n_images": int(len(images)),
-        "close_fraction": close_fraction if method == "sfa" else None, "optimizer": "Adam, lr/10 for the last quarter",
+        "close_fraction": close_fraction if method == "sfa" else None, "optimizer": optimizer,
+        "schedule": (schedule or step_lr).__name__,
     }
     return PretrainResult(name, "digits", net, history, seconds, iterations * batch_size, config)
 
@@ -219,6 +302,8 @@ def pretrain_natural(
     log_every: int = 50,
     progress: bool = True,
     optimizer: str = "adam",
+    checkpoints: Checkpoints | None = None,
+    schedule: Callable | None = None,
 ) -> PretrainResult:
     """Train CaffeNet conv1-conv5 + ``C256-C128-F500-D-Op`` on camera-motion pairs of ``images``.
 
@@ -243,13 +328,15 @@ def pretrain_natural(
                 return egomotion_loss(logits, labels), _accuracies(logits, labels)
 
         start = time.perf_counter()
-        history = train_loop(net, step, iterations, lr, "pretrain natural egomotion", log_every, progress, optimizer)
+        history = train_loop(net, step, iterations, lr, "pretrain natural egomotion", log_every, progress, optimizer,
+                             checkpoints, (generator,), device, schedule)
         seconds = time.perf_counter() - start
     net = net.to(memory_format=torch.contiguous_format).eval()
     config = {
         "method": "egomotion", "iterations": iterations, "batch_size": batch_size, "lr": lr, "seed": seed,
         "device": str(device), "precision": precision.to_dict(), "crop_size": crop_size, "n_images": int(len(images)),
-        "image_size": list(images.shape[1:3]), "ranges": ranges.to_dict(), "optimizer": "Adam, lr/10 for the last quarter",
+        "image_size": list(images.shape[1:3]), "ranges": ranges.to_dict(), "optimizer": optimizer,
+        "schedule": (schedule or step_lr).__name__,
     }
     return PretrainResult("egomotion", "natural", net, history, seconds, iterations * batch_size, config)
 

@@ -1,0 +1,86 @@
+"""Killed egomotion jobs resume: SIGKILL mid-run, the same command again, the same weights and table."""
+from __future__ import annotations
+
+import csv
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from features.egomotion.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ["--budget", "quick", "--threads", "1", "--quiet", "--seed", "3"]
+PRETRAIN = ["pretrain", "--method", "egomotion", "--iterations", "40", "--batch-size", "8", "--checkpoint-seconds", "0"]
+
+
+def _command(args: list[str]) -> list[str]:
+    return [sys.executable, "-c", "import sys; from features.egomotion.cli import main; sys.exit(main(sys.argv[1:]))",
+            *args]
+
+
+def kill_when(args: list[str], marker: Path, timeout: float = 120) -> None:
+    """Start ``p2v egomotion ARGS`` in a child; SIGKILL it as soon as ``marker`` exists."""
+    child = subprocess.Popen(_command(args), cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + timeout
+    while not marker.exists():
+        if child.poll() is not None:
+            pytest.fail(f"finished before it could be killed: {child.stderr.read()[-2000:]}")
+        if time.time() > deadline:
+            child.kill()
+            pytest.fail("no checkpoint appeared")
+        time.sleep(0.005)
+    os.kill(child.pid, signal.SIGKILL)
+    child.wait(timeout=60)
+    assert child.returncode == -signal.SIGKILL
+
+
+def assert_same_state(a: Path, b: Path) -> None:
+    sa, sb = torch.load(a, weights_only=True), torch.load(b, weights_only=True)
+    assert list(sa) == list(sb)
+    for k in sa:
+        assert torch.equal(sa[k], sb[k]), k  # bit for bit, not close
+
+
+def test_killed_pretraining_resumes_to_the_uninterrupted_weights(tmp_path):
+    whole, killed = tmp_path / "whole", tmp_path / "killed"
+    assert main([*PRETRAIN, "--out", str(whole), *TINY]) == 0
+    partial = tmp_path / ".killed.partial"
+    kill_when([*PRETRAIN, "--out", str(killed), *TINY], partial / "egomotion.checkpoint.pt")
+    assert not killed.exists() and (partial / "settings.json").is_file()
+    saved = torch.load(partial / "egomotion.checkpoint.pt", weights_only=False)
+    assert 0 < saved["iteration"] < 40  # killed mid-run
+    # another setting is refused, not mixed in
+    assert main([*PRETRAIN[:4], "41", *PRETRAIN[5:], "--out", str(killed), *TINY]) == 2
+    assert main([*PRETRAIN, "--out", str(killed), *TINY]) == 0  # the same command continues
+    assert not partial.exists()
+    for name in ("bcnn.pt", "siamese.pt"):
+        assert_same_state(whole / "egomotion" / name, killed / "egomotion" / name)
+    assert sorted(p.name for p in killed.iterdir()) == ["egomotion"]
+    assert main([*PRETRAIN, "--out", str(killed), *TINY]) == 2  # finished: refused without --force
+
+
+def _table(path: Path) -> list[dict]:
+    with open(path, newline="") as fh:
+        return [{k: v for k, v in row.items() if k != "seconds"} for row in csv.DictReader(fh)]
+
+
+def test_killed_finetuning_resumes_to_the_uninterrupted_table(tmp_path):
+    pre = tmp_path / "pre"
+    assert main(["pretrain", "--method", "egomotion", "--iterations", "3", "--batch-size", "4", "--out", str(pre),
+                 *TINY]) == 0
+    finetune = ["finetune", "--pretrained", str(pre), "--labels", "100,300", "--runs", "3", "--iterations", "60",
+                "--batch-size", "16", "--test-limit", "200", "--protocol", "seed", *TINY]
+    whole, killed = tmp_path / "whole", tmp_path / "killed"
+    assert main([*finetune, "--out", str(whole)]) == 0
+    partial = tmp_path / ".killed.partial"
+    kill_when([*finetune, "--out", str(killed)], partial / "runs.json")
+    assert not killed.exists()
+    assert main([*finetune, "--out", str(killed)]) == 0
+    assert _table(killed / "finetune.csv") == _table(whole / "finetune.csv")
+    assert len(_table(whole / "finetune.csv")) == 2 * 2 * 3  # scratch and egomotion x 2 budgets x 3 runs
