@@ -9,7 +9,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-SCRIPTS = ["calibration.py", "bench_ridge.py", "bench_extraction.py", "bench_gabor.py", "bench_tuning.py", "bench_dask.py"]
+SCRIPTS = ["calibration.py", "bench_ridge.py", "bench_extraction.py", "bench_gabor.py", "bench_tuning.py", "bench_dask.py",
+           "bench_egomotion.py"]
 SIZED = {"bench_ridge.py", "bench_extraction.py", "bench_gabor.py", "bench_tuning.py", "bench_dask.py"}
 
 

@@ -46,14 +46,20 @@ def test_fit_columns_are_consistent(tiny_job):
     cv = np.stack([t[f"cv_r__{s}"][fitted] for s in LAYERS])
     assert list(np.array(LAYERS)[cv.argmax(0)]) == list(t["best_space"][fitted])
     test = np.stack([t[f"test_r__{s}"][fitted] for s in LAYERS])
-    np.testing.assert_allclose(t["test_r"][fitted], test[cv.argmax(0), np.arange(fitted.sum())])
+    # the selected space's own double, written by repr: exact
+    np.testing.assert_allclose(t["test_r"][fitted], test[cv.argmax(0), np.arange(fitted.sum())], rtol=0, atol=0)
     # p-value and significance agree with scipy's one-sided Pearson test at n_test.
     n_test = json.loads((tiny_job.fit_convnet / "fit.json").read_text())["n_test"]
     r = t["test_r"][fitted]
-    expected_p = scipy.stats.t.sf(r * np.sqrt((n_test - 2) / (1 - r**2)), n_test - 2)
-    np.testing.assert_allclose(t["p_value"][fitted], expected_p, rtol=1e-6, atol=1e-12)
+    t_stat = r * np.sqrt((n_test - 2) / (1 - r**2))
+    expected_p = scipy.stats.t.sf(t_stat, n_test - 2)
+    # Both are float64 special.stdtr (t.sf calls it); only t differs: 1 - r^2 against (1 - r)(1 + r), <= 4
+    # ulps x (1 + r^2 / (1 - r^2)) relative, which sf amplifies by <= t^2 + 1; stdtr's own error ~ tens of ulps.
+    p_rtol = float(np.max((t_stat**2 + 1) * 4 * 2.0 ** -52 * (1 + r**2 / (1 - r**2)))) + 64 * 2.0 ** -52
+    np.testing.assert_allclose(t["p_value"][fitted], expected_p, rtol=p_rtol, atol=0)
     assert (_flag(t["significant"][fitted]) == (t["p_value"][fitted] < 1e-3)).all()
-    np.testing.assert_allclose(t["explained_variance"][fitted], np.maximum(r, 0) ** 2)
+    # the same double squared (correctly rounded) and written by repr: exact
+    np.testing.assert_allclose(t["explained_variance"][fitted], np.maximum(r, 0) ** 2, rtol=0, atol=0)
 
 
 def test_recovery_on_tiny_study(tiny_job):

@@ -59,6 +59,25 @@ def direct_bootstrap(values: np.ndarray, n_bootstrap: int, seed: int) -> tuple[f
 
 # encoding.stats.bootstrap_mean's sd convention (sample sd of the bootstrap means)
 BOOTSTRAP_DDOF = 1
+F64 = 2.0 ** -53  # float64 unit roundoff
+
+
+def gamma64(n: int) -> float:
+    """Worst-case relative error of a float64 sum of n terms, in any order (Higham, Thm 3.1)."""
+    return n * F64 / (1 - n * F64)
+
+
+def bootstrap_rtol(values: np.ndarray, sd: float, n_bootstrap: int) -> float:
+    """How far two float64 evaluations of direct_bootstrap may differ, whatever their summation order.
+
+    values >= 0, so each draw (a mean of n) errs by <= gamma(n + 1) relative and their mean adds
+    gamma(n_bootstrap + 1); the sd sees the draws' errors (<= gamma(n + 1) max(values), twice: draw and
+    mean) against its own size, plus its 300-term sum of squares (halved by the sqrt). Both sides err.
+    """
+    n = len(values)
+    mean_tol = gamma64(n + 1) + gamma64(n_bootstrap + 1)
+    sd_tol = 2.01 * gamma64(n + 1) * values.max() / sd + gamma64(n_bootstrap + 3) / 2 + F64 if sd > 0 else 0.0
+    return 2 * max(mean_tol, sd_tol)
 
 
 def test_bootstrap_cells_match_direct_numpy():
@@ -76,9 +95,11 @@ def test_bootstrap_cells_match_direct_numpy():
             sig = 100.0 * (t["significant"][counted] == "true")
             ev = 100.0 * t["explained_variance"][counted]
             np.testing.assert_allclose((table.pct_significant[f, r], table.pct_significant_sd[f, r]),
-                                       direct_bootstrap(sig, 300, 7), rtol=1e-12)
+                                       direct_bootstrap(sig, 300, 7),
+                                       rtol=bootstrap_rtol(sig, table.pct_significant_sd[f, r], 300))
             np.testing.assert_allclose((table.pct_explained[f, r], table.pct_explained_sd[f, r]),
-                                       direct_bootstrap(ev, 300, 7), rtol=1e-12)
+                                       direct_bootstrap(ev, 300, 7),
+                                       rtol=bootstrap_rtol(ev, table.pct_explained_sd[f, r], 300))
             assert table.n_voxels[f, r] == counted.sum()
 
 
@@ -102,12 +123,16 @@ def test_significant_counts_equal_voxels_tsv(tmp_path, capsys):
             assert int(row[f"{roi}_n_voxels"]) == len(counted)
             assert int(row[f"{roi}_n_significant"]) == n_sig
             if counted:  # the bootstrap mean lands near the observed share
-                assert abs(float(row[f"{roi}_pct_significant_mean"]) - 100 * n_sig / len(counted)) < 3 * float(row[f"{roi}_pct_significant_sd"]) + 1e-9
+                # it is unbiased for the share, with standard error sd / sqrt(200): 5 s.e. (two-sided
+                # p ~ 6e-7), plus float64 rounding of a share <= 100 where sd = 0
+                sd = float(row[f"{roi}_pct_significant_sd"])
+                assert abs(float(row[f"{roi}_pct_significant_mean"]) - 100 * n_sig / len(counted)) < 5 * sd / np.sqrt(200) + 64 * F64 * 100
             else:
                 assert row[f"{roi}_pct_significant_mean"] == ""
     # the significance cutoff in r implied by each fit's test-set size
-    assert float(rows[0]["r_threshold"]) == pytest.approx(stats.r_threshold(126, p=1e-3))
-    assert float(rows[1]["r_threshold"]) == pytest.approx(stats.r_threshold(60, p=1e-3))
+    # the CSV holds repr of the same function's double: exact
+    assert float(rows[0]["r_threshold"]) == pytest.approx(stats.r_threshold(126, p=1e-3), rel=0, abs=0)
+    assert float(rows[1]["r_threshold"]) == pytest.approx(stats.r_threshold(60, p=1e-3), rel=0, abs=0)
     assert f"r > {stats.r_threshold(60, p=1e-3):.3f}" in printed
     for name in ("table.csv", "table.md", "table.tex", "bars.png", "bars.svg", "report.json"):
         assert (tmp_path / "R" / name).stat().st_size > 0
@@ -122,7 +147,9 @@ def test_r_threshold_is_the_p_cutoff_of_pearson_r():
     for n in (30, 126):
         r = stats.r_threshold(n, p=1e-3)
         t = r * np.sqrt((n - 2) / (1 - r * r))
-        assert st.t.sf(t, n - 2) == pytest.approx(1e-3, rel=1e-6)
+        # float64 round trip: t -> r -> t costs ~12 ulps (1 - r^2 at r <= 0.55 keeps its bits), which sf
+        # amplifies by <= t^2 + 1; stdtrit and stdtr err by <= ~100 ulps each
+        assert st.t.sf(t, n - 2) == pytest.approx(1e-3, rel=(t * t + 1) * 12 * 2 * F64 + 200 * 2 * F64)
 
 
 def test_markdown_and_latex_render_cells():
