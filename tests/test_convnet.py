@@ -17,17 +17,21 @@ import torchvision
 from encoding.errors import InputError
 from encoding.hardware import fast_path
 from features.caffenet import CAFFENET_LAYERS, CaffeNet
-from features.convnet import ALEXNET_LAYERS, fast_path_agreement, load_convnet, state_dict_sha256
+from features.convnet import ALEXNET_LAYERS, FAST_PATH_MIN_R, fast_path_agreement, load_convnet, state_dict_sha256
 
 MEAN = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
 STD = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
 
 
 def plain_input(images: np.ndarray, size: int) -> torch.Tensor:
-    """The preprocessing contract, written out: whole-image antialiased bilinear resize, [0,1], ImageNet norm."""
+    """The preprocessing contract, written out: whole-image antialiased bilinear resize, [0,1], ImageNet norm.
+
+    Contiguous NCHW, as the contract's input (the resize of a permuted uint8 image is channels_last): the
+    networks then run the same kernels on both sides, and float32 layers compare exactly.
+    """
     x = torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2)
     x = F.interpolate(x, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
-    return (x.float() / 255 - MEAN) / STD
+    return ((x.float() / 255 - MEAN) / STD).contiguous()
 
 
 def plain_alexnet(model, x):
@@ -53,7 +57,11 @@ def seeded(build, seed):
     return build().eval()
 
 
-def assert_layers_equal(got: dict, ref: dict, rel: float = 1e-5):
+# The extractor runs the very modules of the reference on the same float32 tensor (same layout, same
+# batch): the same kernels sum in the same order, bit for bit on any CPU. (With a channels_last
+# reference, oneDNN's NHWC kernels sum otherwise: 3e-6 of the largest value here, and no useful
+# worst-case bound through seven layers.)
+def assert_layers_equal(got: dict, ref: dict, rel: float = 0.0):
     assert list(got) == list(ref)
     for k in ref:
         r = ref[k].reshape(len(ref[k]), -1)
@@ -121,9 +129,12 @@ def test_preprocessing_resizes_whole_image(alexnet):
     x = alexnet.preprocessing(image)
     white, black = (1 - MEAN) / STD, (0 - MEAN) / STD
     assert x.shape == (1, 3, 224, 224)
-    torch.testing.assert_close(x[0, :, :, -1], white[0, :, 0].expand(3, 224), rtol=0, atol=1e-6)
-    torch.testing.assert_close(x[0, :, :, 0], black[0, :, 0].expand(3, 224), rtol=0, atol=1e-6)
-    # the white quarter stays a quarter of the width
+    # uniform columns resize to exactly 255 and 0 (the fixed-point weights sum to one), then take the same
+    # float32 steps as white and black: exact
+    torch.testing.assert_close(x[0, :, :, -1], white[0, :, 0].expand(3, 224), rtol=0, atol=0)
+    torch.testing.assert_close(x[0, :, :, 0], black[0, :, 0].expand(3, 224), rtol=0, atol=0)
+    # the white quarter stays a quarter of the width: upsampling 128 -> 224 blends input columns 95 and 96
+    # only into output columns 167 and 168, the two that may land on either side of the mean
     assert abs(int((x[0, 0, 0] > 0).sum()) - 56) <= 2
 
 
@@ -132,12 +143,16 @@ def test_fast_path_agrees_with_fp32(name, alexnet, caffenet, images):
     net = alexnet if name == "alexnet" else caffenet
     r = fast_path_agreement(net, images, batch_size=3)
     assert list(r) == net.layers
-    assert min(r.values()) >= 0.999, r
+    assert min(r.values()) >= FAST_PATH_MIN_R, r  # the documented criterion for taking the fast path
     fast, exact = net(images[:3], fast=True), net(images[:3])
     assert all(fast[k].dtype == torch.float32 and fast[k].shape == exact[k].shape for k in exact)
     # the pooled r of one layer, computed independently on the first batch
     r_fc7 = np.corrcoef(fast["fc7"].ravel(), exact["fc7"].ravel())[0, 1]
-    assert abs(r_fc7 - r["fc7"]) < 1e-4 and r_fc7 >= 0.999
+    # Both compare the same outputs, r_fc7 on the first 3 images, r["fc7"] on all 6: two correlations <= 1
+    # differ by at most how far the lower is below 1, plus r["fc7"]'s float32 dot products over n = 3 x 4096
+    # terms (sqrt(n) u in practice, times E[x^2] / var x <= pi / (pi - 1) for ReLU outputs), each side
+    rounding = 2 * np.sqrt(3 * 4096) * 2.0**-24 * np.pi / (np.pi - 1)
+    assert abs(r_fc7 - r["fc7"]) <= 1 - min(r_fc7, r["fc7"]) + rounding and r_fc7 >= FAST_PATH_MIN_R
     assert net.fast_plan == fast_path("cpu")  # the one rule of encoding.hardware, asked once
     if net.fast_plan.reduced:
         assert not torch.equal(fast["conv5"], exact["conv5"])  # a lower-precision path really ran

@@ -121,8 +121,9 @@ def test_energy_is_invariant_to_grating_phase():
     for f in (8, 16):
         energy = torch.stack([pyramid.energies(_gratings(pyramid, [f], thetas, p)) for p in phases]).numpy()
         for k, theta in enumerate(thetas):
+            # the centre position is 0 x step + 0.5: exactly 0.5 (the next is >= 0.13 away)
             centre = np.flatnonzero((ch.spatial_freq == f) & (ch.orientation == theta)
-                                    & np.isclose(ch.centerh, 0.5) & np.isclose(ch.centerv, 0.5))
+                                    & np.isclose(ch.centerh, 0.5, rtol=0, atol=0) & np.isclose(ch.centerv, 0.5, rtol=0, atol=0))
             matched = energy[:, k, centre[0]]
             # sin and cos alone swing between 0 and their peak with the phase; their energy must not. The
             # 0.001 mask and the pixel grid leave a float64 pair's energy varying by <= 1.8e-4 here; float32

@@ -46,7 +46,9 @@ def test_layout_is_posterior_to_anterior_and_disjoint():
 def test_layer_rises_along_hierarchy():
     rng = np.random.default_rng(0)
     means = [np.mean([layer_for_roi(r, 9, 7, rng) for _ in range(400)]) for r in range(9)]
-    assert all(b >= a - 0.05 for a, b in zip(means, means[1:]))
+    # The expected means rise by >= 0.56 per ROI (0.75 before the clip at either end); a draw's sd is
+    # <= 0.67, so a difference of two 400-draw means has s.e. <= 0.047: 5 s.e. still leave a rise of 0.32.
+    assert all(b >= a + 0.56 - 5 * 0.047 for a, b in zip(means, means[1:]))
     assert means[0] < 1 and means[-1] > 5
 
 
@@ -59,6 +61,8 @@ def test_truth_matches_responses(study):
     expected = snr**2 / (1 + snr**2)  # correlation between two presentations
     sig = kind == "signal"
     assert np.corrcoef(r_between[sig], expected[sig])[0, 1] > 0.8
+    # r of two independent presentations has sd ~ 1 / sqrt(119); over 83 noise (66 nonstationary) voxels
+    # the mean's s.e. is 0.010 (0.012): 0.05 is 4-5 s.e.
     assert abs(np.mean(r_between[kind == "noise"])) < 0.05
     assert abs(np.mean(r_between[kind == "nonstationary"])) < 0.05
     assert set(study.truth["space"][kind == "noise"]) == {""}

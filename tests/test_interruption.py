@@ -87,6 +87,10 @@ def test_thread_count_changes_results_only_within_tolerance(tiny_job, tmp_path):
         assert done.returncode == 0, done.stderr
         tables.append(read_tsv(out / "voxels.tsv"))
     one, two = tables
+    # README's documented agreement, not a derived bound: 1 and 2 threads split float32 reductions over up
+    # to p = 43,264 features differently (~sqrt(p) u ~ 1e-5 relative per sum in practice, averaged over the
+    # test images in r); a worst-case bound from the solve's conditioning exceeds 1e-2. Exact agreement
+    # would need thread-count-invariant reductions in the source.
     for space in ("conv5", "fc6", "fc7"):
-        np.testing.assert_allclose(one[f"test_r__{space}"], two[f"test_r__{space}"], atol=1e-5, equal_nan=True)
+        np.testing.assert_allclose(one[f"test_r__{space}"], two[f"test_r__{space}"], rtol=0, atol=1e-5, equal_nan=True)
     np.testing.assert_array_equal(one["alpha"], two["alpha"])

@@ -33,12 +33,87 @@ def binomial_99(n, p=1e-3):
     return scipy.stats.binom.interval(0.99, n, p)
 
 
+U64 = 2.0 ** -53
+ULP = 2 * U64  # float64 spacing at 1
+# scipy's F, t and beta functions (Boost's ibeta and friends) are documented to a few hundred ulps at worst
+SPECIAL = 1000 * ULP
+
+
+def gamma64(n: int) -> float:
+    """Worst-case relative error of a float64 sum of n terms, any order (Higham, Thm 3.1)."""
+    return n * U64 / (1 - n * U64)
+
+
+def _moment_errors(x):
+    """Each voxel's image-mean variance and noise variance, and bounds on their relative errors.
+
+    Both are centred sums of squares (float64, any order): <= 2 gamma(terms + R) c + 4 ulps relative, c =
+    (sum of squares) / (centred sum of squares), the centring's cancellation.
+    """
+    x = np.asarray(x, dtype=np.float64)
+    R, N = x.shape[:2]
+    means = x.mean(axis=0)
+    centred = means - means.mean(axis=0)
+    ss_b, ss_w = (centred ** 2).sum(0), ((x - means) ** 2).sum(axis=(0, 1))
+    eps_b = 2 * gamma64(N + R) * (means ** 2).sum(0) / ss_b + 4 * ULP
+    eps_w = 2 * gamma64(N * R + R) * (x ** 2).sum(axis=(0, 1)) / ss_w + 4 * ULP
+    return ss_b / (N - 1), ss_w / (N * (R - 1)), eps_b, eps_w
+
+
+def anova_rtol(x) -> float:
+    """How far two float64 one-way ANOVA p-values of these voxels may differ: F's error (from both mean
+    squares) times p's sensitivity F pdf(F) / sf(F), plus the F distribution's own error, each side."""
+    R, N = np.shape(x)[:2]
+    mean_var, noise_var, eps_b, eps_w = _moment_errors(x)
+    f = R * mean_var / noise_var
+    d1, d2 = N - 1, N * (R - 1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cond = f * np.exp(scipy.stats.f.logpdf(f, d1, d2) - scipy.stats.f.logsf(f, d1, d2))
+    return float(np.max(2 * cond * (eps_b + eps_w))) + 2 * SPECIAL
+
+
+def snr_atol(x) -> float:
+    """How far two float64 SNRs of these voxels may differ (the worst voxel).
+
+    signal variance = mean_var - noise_var / R errs by delta (from the moments' errors); where it is well
+    above delta the SNR errs by half its relative error; within delta of 0 the clip may fall either way and
+    sqrt moves by <= sqrt(2 delta / noise_var); well below 0 both are exactly 0.
+    """
+    R = np.shape(x)[0]
+    mean_var, noise_var, eps_b, eps_w = _moment_errors(x)
+    signal = mean_var - noise_var / R
+    delta = eps_b * mean_var + eps_w * noise_var / R + 2 * U64 * np.abs(signal)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        away = 0.5 * (delta / signal + eps_w) * np.sqrt(np.maximum(signal, 0) / noise_var) + 2 * ULP
+    bound = np.where(np.abs(signal) <= 2 * delta, np.sqrt(2 * delta / noise_var), np.where(signal > 0, away, 0.0))
+    return 2 * float(bound.max())
+
+
+def ev_atol(x) -> float:
+    """How far two float64 explainable variances of these voxels may differ (the worst voxel).
+
+    z-scoring a repeat errs by <= 2 gamma(N + 2) c_r relative (c_r its centring's cancellation); the mean of
+    R z-scored repeats divides that by how much they cancel, sum|z_r| / |sum z_r|; its variance adds
+    gamma(N + 2); the bias correction scales the error by R / (R - 1).
+    """
+    x = np.asarray(x, dtype=np.float64)
+    R, N = x.shape[:2]
+    d = x - x.mean(axis=1, keepdims=True)
+    c_r = ((x ** 2).sum(axis=1) / (d ** 2).sum(axis=1)).max(axis=0)
+    z = d / np.sqrt((d ** 2).mean(axis=1, keepdims=True))
+    cancel = np.sqrt((np.abs(z).sum(axis=0) ** 2).sum(0) / (z.sum(axis=0) ** 2).sum(0))
+    z_mean = z.mean(axis=0)
+    ev = (z_mean ** 2).sum(0) / (N - 1) / (N / (N - 1))
+    eps = 2 * (2 * gamma64(N + 2) * c_r * cancel + gamma64(N + 2)) + 8 * ULP
+    return 2 * float(np.max(np.abs(ev) * eps * R / (R - 1) + 4 * ULP))
+
+
 # ---------------------------------------------------------------- p_SNR
 
 
 def test_p_snr_anova_matches_f_oneway_per_voxel():
     responses, _, _ = simulate([0.0, 0.3, 1.0], 15, n_images=12, n_repeats=3, seed=1)
-    np.testing.assert_allclose(rel.p_snr(responses), f_oneway_per_voxel(responses), rtol=1e-9, atol=0)
+    np.testing.assert_allclose(rel.p_snr(responses), f_oneway_per_voxel(responses), rtol=anova_rtol(responses), atol=0)
 
 
 @settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -57,10 +132,12 @@ def test_p_snr_property_matches_f_oneway(x):
     no_between = ~constant & (sums == sums[:1]).all(axis=0)
     np.testing.assert_array_equal(got[no_between], 1.0)
     expected[no_between] = 1.0
-    # rtol 1e-9: both compute the F statistic in float64 from a few exact sums; the p-values
-    # differ by the F distribution's evaluation (scipy.special's betainc, ~1e-14 relative)
-    # and the different order of the sums, far inside it.
-    np.testing.assert_allclose(got[~constant], expected[~constant], rtol=1e-9, atol=1e-15)
+    # Both compute F in float64 (sums in different orders; means of quarter-integers need not be exact):
+    # anova_rtol bounds the p-values' difference (the equal-sums voxels are exactly 1 on both sides now);
+    # atol 1e-15 lets p ~ 0 pass whatever its relative rounding.
+    checked = ~constant & ~no_between
+    rtol = anova_rtol(x[:, :, checked]) if checked.any() else 0.0
+    np.testing.assert_allclose(got[~constant], expected[~constant], rtol=rtol, atol=1e-15)
 
 
 def test_p_snr_permutation_exact_on_enumerable_case():
@@ -73,10 +150,13 @@ def test_p_snr_permutation_exact_on_enumerable_case():
     for perm in itertools.permutations(range(6)):
         shuffled = obs[list(perm)]
         f_all.append(scipy.stats.f_oneway(*[shuffled[labels == n] for n in range(3)]).statistic)
+    # a tie window, not an error bound: wider than F's float64 rounding (~1e-15 relative), far narrower than
+    # the gaps between distinct F of 6 values
     exact = np.mean(np.array(f_all) >= f_obs * (1 - 1e-12))
     n_perm = 20000
     p = rel.p_snr(x, method="permutation", n_permutations=n_perm, seed=3)[0]
     se = np.sqrt(exact * (1 - exact) / n_perm)
+    # 5 Monte-Carlo standard errors (p ~ 6e-7), plus the estimate's granularity (1 / n_perm)
     assert abs(p - exact) < 5 * se + 1 / n_perm
 
 
@@ -86,7 +166,7 @@ def test_p_snr_permutation_agrees_with_anova_and_chunking():
     p_perm = rel.p_snr(responses, method="permutation", n_permutations=n_perm, seed=0)
     p_anova = rel.p_snr(responses)
     # Gaussian data: the permutation null approaches the F distribution; the
-    # Monte-Carlo sd of p is at most 0.5 / sqrt(n_perm) = 0.011.
+    # Monte-Carlo sd of p is at most 0.5 / sqrt(n_perm) = 0.011: 0.06 is 5.4 sd (p ~ 7e-8 per voxel).
     assert np.max(np.abs(p_perm - p_anova)) < 0.06
     assert np.all(p_perm >= 1 / (1 + n_perm))
     chunked = rel.p_snr(responses, method="permutation", n_permutations=n_perm, seed=0, chunk_size=7)
@@ -133,7 +213,8 @@ def test_snr_tracks_true_snr():
 def test_snr_of_pure_noise_is_near_zero():
     responses, _, _ = simulate([0.0], 2000, n_images=200, n_repeats=2, seed=6)
     estimate = rel.snr(responses)
-    # Signal variance is clipped at 0: about half the voxels estimate exactly 0.
+    # Signal variance is clipped at 0: about half the voxels estimate exactly 0 (binomial sd over 2000
+    # voxels: 0.011, so +-0.1 is 9 sd).
     assert 0.4 < np.mean(estimate == 0) < 0.6
     assert np.quantile(estimate, 0.99) < 0.5
 
@@ -155,8 +236,9 @@ def test_explainable_variance_formula_and_truth():
     responses, true_snr, _ = simulate(levels, 300, n_images=300, n_repeats=n_repeats, seed=7)
     ev = rel.explainable_variance(responses)
     raw = rel.explainable_variance(responses, bias_correction=False)
-    np.testing.assert_allclose(ev, voxelwise_tutorials_ev(responses), rtol=1e-10, atol=1e-12)
-    np.testing.assert_allclose(raw, voxelwise_tutorials_ev(responses, False), rtol=1e-10, atol=1e-12)
+    # float64 both, the z-scores and variances summed in different orders
+    np.testing.assert_allclose(ev, voxelwise_tutorials_ev(responses), rtol=0, atol=ev_atol(responses))
+    np.testing.assert_allclose(raw, voxelwise_tutorials_ev(responses, False), rtol=0, atol=ev_atol(responses))
     for level in levels:
         sel = true_snr == level
         truth = level ** 2 / (1 + level ** 2)
@@ -168,10 +250,12 @@ def test_explainable_variance_formula_and_truth():
 def test_noise_ceiling_r_closed_form_and_simulation():
     snr_true = np.array([0.3, 1.0, 2.0])
     f = snr_true ** 2 / (1 + snr_true ** 2)
-    np.testing.assert_allclose(rel.noise_ceiling_r(f), np.sqrt(f))
+    np.testing.assert_allclose(rel.noise_ceiling_r(f), np.sqrt(f), rtol=0, atol=0)  # the same sqrt of the same f
     for k in (1, 2, 12):
-        # corr(signal, mean of k presentations) = snr / sqrt(snr^2 + 1/k)
-        np.testing.assert_allclose(rel.noise_ceiling_r(f, k), snr_true / np.sqrt(snr_true ** 2 + 1 / k))
+        # corr(signal, mean of k presentations) = snr / sqrt(snr^2 + 1/k); float64, through f = snr^2 /
+        # (1 + snr^2) and back: ~10 roundings, conditioned by 1 + snr^2 <= 5
+        np.testing.assert_allclose(rel.noise_ceiling_r(f, k), snr_true / np.sqrt(snr_true ** 2 + 1 / k),
+                                   rtol=5 * 10 * ULP, atol=0)
     out = rel.noise_ceiling_r(np.array([-0.2, 0.0, np.nan]))
     assert out[0] == 0 and out[1] == 0 and np.isnan(out[2])
 
@@ -179,6 +263,8 @@ def test_noise_ceiling_r_closed_form_and_simulation():
     responses, true_snr, signal = simulate([1.0], 500, n_images=200, n_repeats=12, seed=8)
     mean = responses.mean(axis=0)
     r = np.array([np.corrcoef(signal[:, v], mean[:, v])[0, 1] for v in range(mean.shape[1])])
+    # each r has sd ~ (1 - r^2) / sqrt(200) = 0.011, the mean of 500 ~0.0005; r's own bias is ~(1 - r^2) / 400:
+    # 0.01 is ~20 sd
     assert abs(r.mean() - rel.noise_ceiling_r(np.array([0.5]), 12)[0]) < 0.01
 
 
@@ -203,9 +289,10 @@ def test_reliability_skips_unusable_voxels_and_matches_parts(tmp_path):
         assert np.isnan(values[bad]).all() and np.isfinite(values[~bad]).all()
 
     good = responses[:, :, ~bad]
-    np.testing.assert_allclose(result.p_snr[~bad], f_oneway_per_voxel(good), rtol=1e-9)
-    np.testing.assert_allclose(result.snr[~bad], rel.snr(good), rtol=1e-12)
-    np.testing.assert_allclose(result.explainable_variance[~bad], voxelwise_tutorials_ev(good), rtol=1e-10)
+    # float64 throughout; chunks of 6 voxels may take other (SIMD or tail) paths through the same sums
+    np.testing.assert_allclose(result.p_snr[~bad], f_oneway_per_voxel(good), rtol=anova_rtol(good), atol=0)
+    np.testing.assert_allclose(result.snr[~bad], rel.snr(good), rtol=0, atol=snr_atol(good))
+    np.testing.assert_allclose(result.explainable_variance[~bad], voxelwise_tutorials_ev(good), rtol=0, atol=ev_atol(good))
 
     perm = rel.reliability(responses, method="permutation", n_permutations=200, seed=2)
     np.testing.assert_array_equal(perm.p_snr, rel.p_snr(responses, "permutation", 200, seed=2))
@@ -215,7 +302,8 @@ def test_zero_noise_voxel_is_usable_and_maximally_reliable():
     x = np.repeat(np.arange(5.0)[None, :, None], 3, axis=0)  # identical repeats
     assert rel.usable_voxels(x)[0]
     assert rel.p_snr(x)[0] == 0 and np.isinf(rel.snr(x)[0])
-    assert rel.explainable_variance(x)[0] == pytest.approx(1.0)
+    # identical repeats: var(mean) / mean var = 1 up to the z-scores' and 5-term sums' roundings
+    assert rel.explainable_variance(x)[0] == pytest.approx(1.0, rel=2 * gamma64(5 + 4) + 8 * ULP)
 
 
 @pytest.mark.parametrize("shape", [(10, 4), (1, 10, 4), (3, 1, 4)])

@@ -12,7 +12,57 @@ from sklearn.model_selection import KFold
 from encoding import RidgeCV
 from encoding.ridge import default_alphas, kfold_splits, zscore_kernel
 
-TOL = {np.float64: 1e-8, np.float32: 1e-4}
+U64 = 2.0 ** -53
+UNIT = {np.float64: U64, np.float32: 2.0 ** -24}  # unit roundoff
+
+
+def gamma64(n: int) -> float:
+    """Worst-case relative error of a float64 sum of n products, in any order (Higham, Thm 3.5)."""
+    return n * U64 / (1 - n * U64)
+
+
+def conditioning(X, Y, alpha, solver, splits=None) -> float:
+    """kappa (1 + rho), worst split: how a ridge solve amplifies relative rounding of its inputs.
+
+    kappa = (s_max + alpha) / (s_min + alpha) of the system the solver factors (matrix errors): the centred,
+    z-scored n x n kernel (dual) or p x p Gram (primal), zero eigenvalues included (the eigenvectors of a
+    zero eigenvalue are orthogonal to the data only to rounding, and alpha alone divides them);
+    rho = || |Xc|^T |Yc| || / || Xc^T Yc ||, worst voxel: the right-hand side rounds against the sum of
+    its terms' sizes, and a voxel the features barely explain is a small difference of large sums.
+    """
+    X, Y = np.asarray(X, dtype=np.float64), np.asarray(Y, dtype=np.float64).reshape(len(X), -1)
+    sd = X.std(0)
+    Xz = (X - X.mean(0))[:, sd > 0] / sd[sd > 0]
+    worst = 0.0
+    for rows in splits or [np.arange(len(X))]:
+        Xc, Yc = Xz[rows] - Xz[rows].mean(0), Y[rows] - Y[rows].mean(0)
+        s = np.clip(np.linalg.eigvalsh(Xc @ Xc.T if solver == "dual" else Xc.T @ Xc), 0, None)
+        b = np.linalg.norm(Xc.T @ Yc, axis=0)
+        rho = np.max(np.linalg.norm(np.abs(Xc).T @ np.abs(Yc), axis=0) / np.where(b > 0, b, np.inf))
+        worst = max(worst, (s.max() + alpha) / (s.min() + alpha) * (1 + rho))
+    return worst
+
+
+def fit_rtol(X, Y, alpha, dtype, solver, splits=None) -> float:
+    """Bound on the relative error of ridge weights or predictions computed in `dtype`, worst split.
+
+    Rounding each z-score, centred target and product (a few u), the m = max(n, p) products summed per
+    kernel or Gram entry (sqrt(m) u in practice, any order) and the documented sqrt(r) eps truncation of
+    the alpha components (<= 2 sqrt(m) u) perturb the inputs by (3 sqrt(m) + 4) u relative, amplified by
+    :func:`conditioning`.
+    """
+    return conditioning(X, Y, alpha, solver, splits) * (3 * np.sqrt(max(np.shape(X))) + 4) * UNIT[np.dtype(dtype).type]
+
+
+def reference_r_error(ref: Ridge, X_test: np.ndarray) -> float:
+    """How far rounding moves the r of sklearn's float64 predictions (the worst voxel).
+
+    Each prediction (a p-term dot product, then + intercept ~50) errs by <= gamma(p) |X| |w| + u |pred|;
+    r moves by <= 2 (largest error) / sd(predictions), which matters where alpha shrinks them to ~constant.
+    """
+    pred = ref.predict(X_test).reshape(len(X_test), -1)
+    err = gamma64(X_test.shape[1]) * (np.abs(X_test) @ np.abs(ref.coef_.reshape(-1, X_test.shape[1]).T)) + U64 * np.abs(pred)
+    return float(np.max(2 * err.max(0) / pred.std(0))) + gamma64(4 * len(X_test))  # + np.corrcoef's sums
 
 
 def make_problem(n, p, V, seed=0, dtype=np.float64):
@@ -60,7 +110,7 @@ def test_solver_matches_closed_form_and_sklearn(dtype, solver, chunk_size, p, V)
     w = np.linalg.solve(Xc.T @ Xc + alpha * np.eye(p), Xc.T @ Yc)
     sk = Ridge(alpha=alpha, fit_intercept=True).fit(Xz, Y64)
 
-    tol = TOL[dtype]
+    tol = fit_rtol(X_train, Y_train, alpha, dtype, solver) + fit_rtol(X_train, Y_train, alpha, np.float64, solver)  # ours + the float64 reference
     assert rel_err(model.coef_for(np.arange(V)), w) < tol
     assert rel_err(model.coef_for(np.arange(V)), sk.coef_.T) < tol
     assert rel_err(model.intercept_, sk.intercept_) < tol
@@ -69,7 +119,9 @@ def test_solver_matches_closed_form_and_sklearn(dtype, solver, chunk_size, p, V)
     assert rel_err(pred, sk.predict(Xz_new)) < tol
     assert rel_err(model.coef_for([3, 0]), w[:, [3, 0]]) < tol
     coef = model.coef_for(np.arange(V))
-    assert np.abs(coef[1]).max() <= 1e-12 * np.abs(coef).max()  # the constant feature drops out
+    # the constant feature drops out: its z-scores are exactly 0 (dual: its weight is exactly 0); in the
+    # primal, float64 eigh's backward error (~p u64 of the Gram) leaks into it, amplified by the solve
+    assert np.abs(coef[1]).max() <= 2 * p * conditioning(X_train, Y_train, alpha, solver) * U64 * np.abs(coef).max()
 
 
 @pytest.mark.parametrize("dtype", [np.float64, np.float32])
@@ -86,13 +138,19 @@ def test_cv_matches_bruteforce_sklearn(dtype, solver, alpha_per_voxel):
     Xz = zscore_like_sklearn(X.astype(np.float64))[0]
     Y64 = Y.astype(np.float64)
     brute = np.zeros((len(alphas), V))
-    for train, test in KFold(n_splits=5, shuffle=False).split(Xz):
+    ref_error = np.zeros(len(alphas))
+    folds = list(KFold(n_splits=5, shuffle=False).split(Xz))
+    for train, test in folds:
         for i, alpha in enumerate(alphas):
-            pred = Ridge(alpha=alpha, fit_intercept=True).fit(Xz[train], Y64[train]).predict(Xz[test])
-            brute[i] += corr_columns(pred, Y64[test]) / 5
+            ref = Ridge(alpha=alpha, fit_intercept=True).fit(Xz[train], Y64[train])
+            brute[i] += corr_columns(ref.predict(Xz[test]), Y64[test]) / 5
+            ref_error[i] = max(ref_error[i], reference_r_error(ref, Xz[test]))
 
-    tol = TOL[dtype]
-    np.testing.assert_allclose(model.cv_scores_all_, brute, rtol=0, atol=tol)
+    # r moves by <= 2x the relative error of the predictions (ours), plus the reference's own
+    trains = [train for train, _ in folds]
+    tol = np.array([2 * fit_rtol(X, Y, a, dtype, solver, trains) for a in alphas]) + ref_error
+    for i in range(len(alphas)):
+        np.testing.assert_allclose(model.cv_scores_all_[i], brute[i], rtol=0, atol=tol[i])
     if alpha_per_voxel:
         best = brute.argmax(0)
         assert len(set(best)) > 1  # the problem does exercise per-voxel choice
@@ -101,12 +159,13 @@ def test_cv_matches_bruteforce_sklearn(dtype, solver, alpha_per_voxel):
         best = np.full(V, brute.mean(1).argmax())
         assert 0 < best[0] < len(alphas) - 1  # an interior optimum, not an edge of the grid
         assert isinstance(model.alpha_, float) and model.alpha_ == alphas[best[0]]
-    np.testing.assert_allclose(model.cv_scores_, brute[best, np.arange(V)], rtol=0, atol=tol)
+    np.testing.assert_allclose(model.cv_scores_, brute[best, np.arange(V)], rtol=0, atol=tol[best].max())
 
     # the refit on all rows at the chosen alpha(s)
     for v in range(V):
         sk = Ridge(alpha=alphas[best[v]], fit_intercept=True).fit(Xz, Y64[:, v])
-        assert rel_err(model.predict(X)[:, v], sk.predict(Xz)) < tol
+        refit_tol = fit_rtol(X, Y[:, v], alphas[best[v]], dtype, solver) + fit_rtol(X, Y[:, v], alphas[best[v]], np.float64, solver)
+        assert rel_err(model.predict(X)[:, v], sk.predict(Xz)) < refit_tol
 
 
 @pytest.mark.parametrize("dtype", [np.float64, np.float32])
@@ -120,11 +179,17 @@ def test_alpha_components_fewer_than_alphas_and_exact(dtype):
     assert max(model.cv_components_) < len(model.alphas_)
     Xz, Y64 = zscore_like_sklearn(X.astype(np.float64))[0], Y.astype(np.float64)
     brute = np.zeros((len(model.alphas_), V))
-    for train, test in KFold(n_splits=3).split(Xz):
+    ref_error = np.zeros(len(model.alphas_))
+    folds = list(KFold(n_splits=3).split(Xz))
+    for train, test in folds:
         for i, alpha in enumerate(model.alphas_):
-            pred = Ridge(alpha=alpha).fit(Xz[train], Y64[train]).predict(Xz[test])
-            brute[i] += corr_columns(pred, Y64[test]) / 3
-    np.testing.assert_allclose(model.cv_scores_all_, brute, rtol=0, atol=TOL[dtype])
+            ref = Ridge(alpha=alpha).fit(Xz[train], Y64[train])
+            brute[i] += corr_columns(ref.predict(Xz[test]), Y64[test]) / 3
+            ref_error[i] = max(ref_error[i], reference_r_error(ref, Xz[test]))
+    trains = [train for train, _ in folds]
+    for i, alpha in enumerate(model.alphas_):  # as in test_cv_matches_bruteforce_sklearn
+        atol = 2 * fit_rtol(X, Y, alpha, dtype, model.solver_, trains) + ref_error[i]
+        np.testing.assert_allclose(model.cv_scores_all_[i], brute[i], rtol=0, atol=atol)
 
 
 def test_kfold_splits_match_sklearn():
@@ -154,10 +219,16 @@ def test_shuffled_folds_match_bruteforce(p):
     model = RidgeCV(alphas=alphas, cv=folds).fit(X, Y)
     Xz = zscore_like_sklearn(X)[0]
     brute = np.zeros((len(alphas), V))
+    ref_error = np.zeros(len(alphas))
     for train, test in folds:
         for i, alpha in enumerate(alphas):
-            brute[i] += corr_columns(Ridge(alpha=alpha).fit(Xz[train], Y[train]).predict(Xz[test]), Y[test]) / 4
-    np.testing.assert_allclose(model.cv_scores_all_, brute, rtol=0, atol=1e-8)
+            ref = Ridge(alpha=alpha).fit(Xz[train], Y[train])
+            brute[i] += corr_columns(ref.predict(Xz[test]), Y[test]) / 4
+            ref_error[i] = max(ref_error[i], reference_r_error(ref, Xz[test]))
+    trains = [train for train, _ in folds]
+    for i, alpha in enumerate(alphas):  # float64: as in test_cv_matches_bruteforce_sklearn
+        atol = 2 * fit_rtol(X, Y, alpha, np.float64, model.solver_, trains) + ref_error[i]
+        np.testing.assert_allclose(model.cv_scores_all_[i], brute[i], rtol=0, atol=atol)
 
 
 def test_estimator_contract():
@@ -173,13 +244,16 @@ def test_estimator_contract():
     assert model.scale_[1] == 1.0  # the constant feature
     pred = model.predict(X[240:])
     assert pred.shape == (8, 4) and pred.dtype == np.float32
-    np.testing.assert_allclose(model.score(X[240:], Y[240:]), corr_columns(pred, Y[240:]), atol=1e-6)
+    # score takes the same float32 products before the intercept is added; predict's addition rounds
+    # each value (<= u |pred|), which moves r by <= 2 u rms(pred) / sd(pred)
+    atol = float(np.max(2 * UNIT[np.float32] * np.sqrt((pred.astype(np.float64) ** 2).mean(0)) / pred.std(0)))
+    np.testing.assert_allclose(model.score(X[240:], Y[240:]), corr_columns(pred, Y[240:]), rtol=0, atol=atol)
     assert model.coef_for([2]).shape == (30, 1)
 
     per_voxel = RidgeCV(alpha_per_voxel=True, solver="dual").fit(X[:240], Y[:240])
     assert isinstance(per_voxel.alpha_, np.ndarray) and per_voxel.alpha_.shape == (4,)
     assert per_voxel.solver_ == "dual" and set(per_voxel.alpha_) <= set(per_voxel.alphas_)
-    np.testing.assert_allclose(per_voxel.cv_scores_, per_voxel.cv_scores_all_.max(0))
+    np.testing.assert_allclose(per_voxel.cv_scores_, per_voxel.cv_scores_all_.max(0), rtol=0, atol=0)  # the same doubles
     assert RidgeCV().fit(X[:30], Y[:30]).solver_ == "dual"  # p=30 >= n=30
 
 
@@ -190,7 +264,10 @@ def test_score_of_strongly_regularised_float32_fit():
     model = RidgeCV(alphas=[1e9]).fit(X[:40], Y[:40])
     Xz, Xz_test = zscore_like_sklearn(X[:40].astype(np.float64), X[40:].astype(np.float64))
     sk = Ridge(alpha=1e9).fit(Xz, Y[:40].astype(np.float64))
-    np.testing.assert_allclose(model.score(X[40:], Y[40:]), corr_columns(sk.predict(Xz_test), Y[40:]), atol=1e-4)
+    # r moves by <= 2x our predictions' relative error (well conditioned at this alpha), plus the reference's
+    # own (its predictions are ~50 + 1e-5 variations)
+    atol = 2 * fit_rtol(X[:40], Y[:40], 1e9, np.float32, model.solver_) + reference_r_error(sk, Xz_test)
+    np.testing.assert_allclose(model.score(X[40:], Y[40:]), corr_columns(sk.predict(Xz_test), Y[40:]), rtol=0, atol=atol)
 
 
 @pytest.mark.parametrize(
@@ -262,12 +339,18 @@ def test_memmap_input_matches_in_memory(tmp_path, alpha_per_voxel):
     in_memory = RidgeCV(chunk_size=None, alpha_per_voxel=alpha_per_voxel).fit(X[:40], Y[:40])
 
     np.testing.assert_array_equal(on_disk.alpha_, in_memory.alpha_)
-    np.testing.assert_allclose(on_disk.cv_scores_all_, in_memory.cv_scores_all_, rtol=0, atol=1e-5)
+    # Both float32: the kernel summed in blocks of 64 columns or in one product, so each errs by our
+    # bound and they differ by up to twice it (r: twice again), at each alpha
+    folds = [train for train, _ in kfold_splits(40, 5)]
+    for i, alpha in enumerate(in_memory.alphas_):
+        atol = 2 * 2 * fit_rtol(X[:40], Y[:40], alpha, np.float32, "dual", folds)
+        np.testing.assert_allclose(on_disk.cv_scores_all_[i], in_memory.cv_scores_all_[i], rtol=0, atol=atol)
     widest_fit = RecordingMemmap.widest
     pred = on_disk.predict(X_map[40:])
     assert RecordingMemmap.widest == widest_fit  # prediction reads in chunks too
-    assert rel_err(pred, in_memory.predict(X[40:])) < 1e-5
-    assert rel_err(on_disk.coef_for([0, 4]), in_memory.coef_for([0, 4])) < 1e-5
+    refit_tol = 2 * max(fit_rtol(X[:40], Y[:40], a, np.float32, "dual") for a in np.atleast_1d(in_memory.alpha_))
+    assert rel_err(pred, in_memory.predict(X[40:])) < refit_tol
+    assert rel_err(on_disk.coef_for([0, 4]), in_memory.coef_for([0, 4])) < refit_tol
 
 
 @settings(max_examples=60, deadline=None)
@@ -291,8 +374,12 @@ def test_solver_matches_closed_form_property(n, p, V, log_alpha, solver, chunk_s
     Xc, Yc = Xz - Xz.mean(0), Y - Y.mean(0)
     w = np.linalg.solve(Xc.T @ Xc + alpha * np.eye(p), Xc.T @ Yc)
     coef = model.coef_for(np.arange(V))
-    np.testing.assert_allclose(coef, w, rtol=0, atol=1e-8 * max(np.abs(w).max(), 1e-12))
-    np.testing.assert_allclose(model.predict(X), Xc @ w + Y.mean(0), rtol=0, atol=1e-8 * np.abs(Y).max())
+    # float64, ours and np.linalg.solve's: each element errs by at most the normwise bound times ||w||;
+    # a prediction by its row's norm times that, plus adding the mean (<= 2 u64 |Y|)
+    tol = 2 * fit_rtol(X, Y, alpha, np.float64, solver) * np.linalg.norm(w)
+    np.testing.assert_allclose(coef, w, rtol=0, atol=max(tol, 1e-300))
+    np.testing.assert_allclose(model.predict(X), Xc @ w + Y.mean(0), rtol=0,
+                               atol=tol * np.linalg.norm(Xc, axis=1).max() + 4 * U64 * np.abs(Y).max())
 
 
 @pytest.mark.parametrize("n", [50, 900, 1300])  # one, two and three row blocks of the symmetric update
@@ -303,5 +390,8 @@ def test_zscore_kernel_is_the_full_gram_matrix(n):
     zk = zscore_kernel(X, chunk_size=7, dtype=torch.float64)
     K = zk.kernel.numpy()
     assert np.array_equal(K, K.T)
-    assert rel_err(K, Xz @ Xz.T) < 1e-12
-    np.testing.assert_allclose(zk.mean, X.mean(0), rtol=1e-12)
+    # float64 both ways: each entry a 30-term sum of z-score products, each z-score a few roundings
+    # (<= gamma(30 + 8) |Xz| |Xz|^T, twice); the means are n-term sums (<= gamma(n) mean|x|, twice)
+    abs_gram = np.abs(Xz) @ np.abs(Xz).T
+    assert rel_err(K, Xz @ Xz.T) < 2 * gamma64(38) * np.linalg.norm(abs_gram) / np.linalg.norm(Xz @ Xz.T)
+    np.testing.assert_allclose(zk.mean, X.mean(0), rtol=0, atol=2 * gamma64(n) * np.abs(X).mean(0).max())

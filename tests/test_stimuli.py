@@ -70,7 +70,9 @@ def test_resample_is_bilinear_on_the_right_pyramid_level(flip):
             xs = xs[::-1]
         yy, xx = np.meshgrid(ys, xs, indexing="ij")
         want = np.stack([map_coordinates(src[c], [yy, xx], order=1, mode="nearest") for c in range(3)])
-        np.testing.assert_allclose(got, want, atol=1e-3)
+        # float32 lerps of values <= 255 against float64: the fractions round (u each), each pass's
+        # difference, product and sum round (3u), the row pass's errors carry into the column pass
+        np.testing.assert_allclose(got, want, rtol=0, atol=8 * 255 * 2.0 ** -24)
 
 
 def test_colour_jitter_matches_its_definition():
@@ -87,12 +89,21 @@ def test_colour_jitter_matches_its_definition():
     want = gray[..., None] + saturation * (rgb - gray[..., None])  # saturation
     want = (want - mean) * contrast + mean * gain  # contrast about the mean, then exposure
     want = want * balance  # white balance
-    np.testing.assert_allclose(got.transpose(1, 2, 0), want, rtol=1e-5, atol=1e-3)
+    # float32 against float64. The colour matrix has row sums |M| <= 1.08 x 1.2 x (1.3 + 0.3) = 2.07,
+    # so sum_k |M_k x_k| <= 528 and |out| <= 528 + |offset| (<= 1.08 x 255 x 0.4 = 110) = 638: the entries
+    # and products round (2u x 528), three sums (3u x 638), the offset (u x 110), and the library's float32
+    # mean of the 20-pixel subsample (gamma(20) x 255) enters times balance |gain - contrast| <= 0.44
+    u = 2.0 ** -24
+    np.testing.assert_allclose(got.transpose(1, 2, 0), want, rtol=0,
+                               atol=(2 * 528 + 3 * 638 + 110 + 0.44 * 20 * 255) * u)
     # a gray photo is jittered as the RGB photo with three equal planes
     gray_plane = planes[:1]
     as_rgb = np.repeat(gray_plane, 3, axis=0)
+    # float32 both: one product of the matrix's row sum (cast, product, + offset) against three products and
+    # sums (as above): (2 x 528 + 638) u + (2 x 528 + 3 x 638) u
     np.testing.assert_allclose(
-        _jitter(gray_plane, np.random.default_rng(7)), _jitter(as_rgb, np.random.default_rng(7)), atol=1e-3
+        _jitter(gray_plane, np.random.default_rng(7)), _jitter(as_rgb, np.random.default_rng(7)), rtol=0,
+        atol=(4 * 528 + 4 * 638) * u,
     )
 
 

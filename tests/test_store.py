@@ -79,7 +79,7 @@ def test_round_trip_layout(tmp_path):
 def test_float16_store(tmp_path):
     store = write(tmp_path / "F", manifest(dtype="float16"))
     assert store.load("fc").dtype == np.float16
-    np.testing.assert_array_equal(store.load("fc"), truth()["fc"].astype(np.float16))
+    np.testing.assert_array_equal(store.load("fc"), truth()["fc"].astype(np.float16))  # one rounding, as astype's
 
 
 def test_open_store_errors(tmp_path):

@@ -135,6 +135,10 @@ def test_sweep_survives_a_killed_worker_with_the_same_results(swept):
             assert list(a) == list(b)
             for column in a:
                 if a[column].dtype.kind == "f" and column != "alpha":
+                    # Not a derived bound: both are float32 fits on one thread, but in different voxel batches,
+                    # and a BLAS that blocks a product by its width may sum in another order (a worst-case bound
+                    # from these fits' conditioning exceeds 1e-2). They agree bit for bit here; a lost or
+                    # misassembled batch moves r by far more than 1e-6.
                     np.testing.assert_allclose(b[column], a[column], rtol=0, atol=1e-6, equal_nan=True)
                 else:
                     np.testing.assert_array_equal(b[column], a[column], err_msg=f"{out} {column}")
@@ -187,6 +191,7 @@ def test_rerun_skips_finished_units_and_redoes_lost_ones(swept, capsys):
     assert sorted(p.name for p in lost.parent.iterdir()) == ["baseline", "convnet"]
     after = read_tsv(lost / "voxels.tsv")
     np.testing.assert_array_equal(after["alpha"], before["alpha"])
+    # the same fit redone in this process (other voxel batches): as in the first test, not a derived bound
     np.testing.assert_allclose(after["test_r"], before["test_r"], rtol=0, atol=1e-6, equal_nan=True)
     assert "0 done, 8 skipped" in (capsys.readouterr(), main(["sweep", "--plan", str(plan.path)]),
                                    capsys.readouterr().out)[2]

@@ -104,8 +104,15 @@ def test_top_images_match_closed_form_ridge(fitted, tmp_path):
                         voxels=[0], k=5, batch_size=48)
     np.testing.assert_array_equal(result.top_index[0], np.argsort(-expected)[:5])
     np.testing.assert_array_equal(result.bottom_index[0], np.argsort(expected)[:5])
+    # Neither is a derived bound. The stream is float32 (features re-extracted, z-scored, clipped, the float32
+    # refit's weights) against sklearn in float64; at alpha = 1 with p = 14,400 features on n = 160 images the
+    # solve's worst-case amplification of float32 rounding (conditioning (1 + rho) x (3 sqrt(m) + 4) u, as in
+    # test_ridge) exceeds 1. A wrong ranking, clip or z-scoring errs by far more than 1e-4.
     np.testing.assert_allclose(result.top_predicted[0], np.sort(expected)[::-1][:5], rtol=1e-4, atol=1e-4)
-    assert result.refit_test_r[0] == pytest.approx(float(fitted["fit"][0]["test_r"]), abs=1e-5)
+    # The refit repeats the fit's float32 refit of this voxel at its alpha, but as a product of 1 column, not
+    # 4 (matrix-vector and matrix-matrix kernels sum in different orders): equal only to rounding, unbounded
+    # by the same conditioning; exact agreement would need the fit's batch (a source change).
+    assert result.refit_test_r[0] == pytest.approx(float(fitted["fit"][0]["test_r"]), rel=0, abs=1e-5)
     rows = read_rows(tmp_path / "T" / "tuning.tsv")
     assert [int(r["image"]) for r in rows if r["which"] == "top"] == list(np.argsort(-expected)[:5])
     assert (tmp_path / "T" / "montage.png").stat().st_size > 10_000
