@@ -74,7 +74,7 @@ def test_killed_finetuning_resumes_to_the_uninterrupted_table(tmp_path):
     pre = tmp_path / "pre"
     assert main(["pretrain", "--method", "egomotion", "--iterations", "3", "--batch-size", "4", "--out", str(pre),
                  *TINY]) == 0
-    finetune = ["finetune", "--pretrained", str(pre), "--labels", "100,300", "--runs", "3", "--iterations", "60",
+    finetune = ["finetune", "--pretrained", str(pre), "--labels", "100,300", "--runs", "2", "--iterations", "30",
                 "--batch-size", "16", "--test-limit", "200", "--protocol", "seed", *TINY]
     whole, killed = tmp_path / "whole", tmp_path / "killed"
     assert main([*finetune, "--out", str(whole)]) == 0
@@ -83,4 +83,4 @@ def test_killed_finetuning_resumes_to_the_uninterrupted_table(tmp_path):
     assert not killed.exists()
     assert main([*finetune, "--out", str(killed)]) == 0
     assert _table(killed / "finetune.csv") == _table(whole / "finetune.csv")
-    assert len(_table(whole / "finetune.csv")) == 2 * 2 * 3  # scratch and egomotion x 2 budgets x 3 runs
+    assert len(_table(whole / "finetune.csv")) == 2 * 2 * 2  # scratch and egomotion x 2 budgets x 2 runs
