@@ -151,10 +151,12 @@ def fit_study(
     t_fit = time.perf_counter()
     on_dask = not (client is None and workers is None and scheduler is None)
     if on_dask:
-        from .distributed import dask_client, fit_spaces
+        from .distributed import dask_client, default_voxel_batch, fit_spaces, n_workers
 
         with dask_client(client, scheduler, workers) as dask:
             say(f"  fitting {', '.join(candidates)} on Dask ({dask.scheduler.address})")
+            # fixed here and recorded: the batches decide the last bits (a single-process fit with them matches)
+            voxel_batch = voxel_batch or default_voxel_batch(len(fitted), n_workers(dask))
             model = fit_spaces(dask, study_obj.path, {s: owner[s].path for s in candidates}, fitted, alphas=alphas,
                                cv=cv, alpha_per_voxel=alpha_per_voxel, p_threshold=p_threshold, device=device,
                                voxel_batch=voxel_batch, progress=None if verbose else False)

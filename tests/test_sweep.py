@@ -129,19 +129,13 @@ def test_sweep_survives_a_killed_worker_with_the_same_results(swept):
             out = plan.fit_path(subject, fit)
             stores = [plan.store_path(subject, plan.model(m)) for m in fit.models]
             reference = root / "reference" / subject.name / fit.name
-            with one_torch_thread():
-                fit_study(subject.study, stores, reference, spaces=fit.spaces, verbose=False)
+            batch = json.loads((out / "fit.json").read_text())["voxel_batch"]  # the batches the sweep's fit used
+            with one_torch_thread():  # the same batches in one process: the same sums in the same order
+                fit_study(subject.study, stores, reference, spaces=fit.spaces, verbose=False, voxel_batch=batch)
             a, b = read_tsv(reference / "voxels.tsv"), read_tsv(out / "voxels.tsv")
             assert list(a) == list(b)
             for column in a:
-                if a[column].dtype.kind == "f" and column != "alpha":
-                    # Not a derived bound: both are float32 fits on one thread, but in different voxel batches,
-                    # and a BLAS that blocks a product by its width may sum in another order (a worst-case bound
-                    # from these fits' conditioning exceeds 1e-2). They agree bit for bit here; a lost or
-                    # misassembled batch moves r by far more than 1e-6.
-                    np.testing.assert_allclose(b[column], a[column], rtol=0, atol=1e-6, equal_nan=True)
-                else:
-                    np.testing.assert_array_equal(b[column], a[column], err_msg=f"{out} {column}")
+                np.testing.assert_array_equal(b[column], a[column], err_msg=f"{out} {column}")
             assert json.loads((out / "fit.json").read_text())["engine"] == "dask"
 
 
@@ -179,6 +173,7 @@ def test_rerun_skips_finished_units_and_redoes_lost_ones(swept, capsys):
     # A crash mid-fit leaves no fit directory, maybe a temporary; a lost marker is a unit not done.
     lost = plan.out / "fits" / "B" / "baseline"
     before = read_tsv(lost / "voxels.tsv")
+    batch_before = json.loads((lost / "fit.json").read_text())["voxel_batch"]
     shutil.rmtree(lost)
     (lost.parent / ".baseline.tmp-crashed").mkdir()
     (plan.out / "state" / "fit--A--convnet.json").unlink()
@@ -191,8 +186,10 @@ def test_rerun_skips_finished_units_and_redoes_lost_ones(swept, capsys):
     assert sorted(p.name for p in lost.parent.iterdir()) == ["baseline", "convnet"]
     after = read_tsv(lost / "voxels.tsv")
     np.testing.assert_array_equal(after["alpha"], before["alpha"])
-    # the same fit redone in this process (other voxel batches): as in the first test, not a derived bound
-    np.testing.assert_allclose(after["test_r"], before["test_r"], rtol=0, atol=1e-6, equal_nan=True)
+    if json.loads((lost / "fit.json").read_text())["voxel_batch"] == batch_before:  # the same batches: the same bits
+        np.testing.assert_array_equal(after["test_r"], before["test_r"])
+    else:  # the cluster had another size: other batches, a different rounding of the same fit (not a derived bound)
+        np.testing.assert_allclose(after["test_r"], before["test_r"], rtol=0, atol=1e-6, equal_nan=True)
     assert "0 done, 8 skipped" in (capsys.readouterr(), main(["sweep", "--plan", str(plan.path)]),
                                    capsys.readouterr().out)[2]
 
