@@ -20,7 +20,8 @@ test: $(STAMP)
 # (non-vectorised) kernels, oneDNN capped at AVX2 and OpenBLAS's Haswell kernels
 OLD_KERNELS := ATEN_CPU_CAPABILITY=default ONEDNN_MAX_CPU_ISA=AVX2 OPENBLAS_CORETYPE=Haswell
 SENSITIVE := tests/test_ridge.py tests/test_ridge_new_data.py tests/test_distributed.py tests/test_extract.py \
-	tests/test_gabor.py tests/test_convnet.py tests/test_egomotion_*.py tests/test_interruption.py tests/test_hardware.py
+	tests/test_gabor.py tests/test_convnet.py tests/test_egomotion_losses.py tests/test_egomotion_pairs.py \
+	tests/test_egomotion_notation.py tests/test_egomotion_mnist.py tests/test_interruption.py tests/test_hardware.py
 
 test-old-kernels: $(STAMP)
 	$(OLD_KERNELS) $(PY) -m pytest -q $(SENSITIVE)

@@ -135,7 +135,11 @@ def test_p_snr_property_matches_f_oneway(x):
     # Both compute F in float64 (sums in different orders; means of quarter-integers need not be exact):
     # anova_rtol bounds the p-values' difference (the equal-sums voxels are exactly 1 on both sides now);
     # atol 1e-15 lets p ~ 0 pass whatever its relative rounding.
-    checked = ~constant & ~no_between
+    # Identical repeats of every image (but images differ): no within-image variance, F = inf, p = 0 both sides
+    # (exact: the mean of equal quarter-integers is exact); kept out of anova_rtol, whose bound divides by it.
+    no_within = ~constant & ~no_between & (x == x[:1]).all(axis=(0, 1))
+    np.testing.assert_array_equal(got[no_within], 0.0)
+    checked = ~constant & ~no_between & ~no_within
     rtol = anova_rtol(x[:, :, checked]) if checked.any() else 0.0
     np.testing.assert_allclose(got[~constant], expected[~constant], rtol=rtol, atol=1e-15)
 
