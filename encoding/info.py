@@ -57,7 +57,8 @@ def _blas() -> list[str]:
 
         for lib in threadpool_info():
             arch = f", {lib['architecture']}" if lib.get("architecture") else ""
-            out.append(f"{lib['internal_api']} {lib.get('version') or ''} ({lib['prefix']}, {lib['num_threads']} threads{arch})")
+            version = f" {lib['version']}" if lib.get("version") else ""
+            out.append(f"{lib['internal_api']}{version} ({lib['prefix']}, {lib['num_threads']} threads{arch})")
     except ImportError:
         out.append("threadpoolctl not importable")
     return out
