@@ -335,23 +335,32 @@ def import_study(
     import nibabel as nib
 
     out = Path(out)
+    # Everything that can be checked from headers, tables and images first: a typo costs
+    # seconds, not the minutes of reading a real study's betas.
+    if out.exists() and not force:
+        raise InputError("already exists; pass --force to overwrite", out)
     train = _beta_sources(betas_train)
     test = _beta_sources(betas_test)
     ref = train[0]
     for source in train[1:] + test:
         _check_grid(source.path, source.image.shape, source.image.affine, ref.path, ref.image.shape, ref.image.affine)
     masks = parse_roi_masks(roi_masks, ref.path, ref.image.shape, ref.image.affine)
-
-    responses, stimuli = {}, {}
-    for split, sources, order_file, stim_file in (
-        ("train", train, order_train, stimuli_train),
-        ("test", test, order_test, stimuli_test),
-    ):
+    splits = {"train": (train, order_train, stimuli_train), "test": (test, order_test, stimuli_test)}
+    stimuli, volumes = {}, {}
+    for split, (sources, order_file, stim_file) in splits.items():
         stimuli[split] = read_stimuli(Path(stim_file))
-        n_volumes = sum(s.n_volumes for s in sources)
+        n_volumes = sum(s.n_volumes for s in sources)  # from the headers
         desc = sources[0].path.name if len(sources) == 1 else f"the {len(sources)} {split} beta files"
-        volumes = read_order(Path(order_file), n_volumes, len(stimuli[split]), desc)
-        responses[split] = gather_responses(sources, masks.ijk, volumes, split)
+        volumes[split] = read_order(Path(order_file), n_volumes, len(stimuli[split]), desc)
+    if stimuli["train"].shape[1:] != stimuli["test"].shape[1:]:
+        raise InputError(
+            f"image size {stimuli['test'].shape[1:3]} differs from the training images' {stimuli['train'].shape[1:3]}",
+            Path(stimuli_test),
+        )
+
+    responses = {}
+    for split, (sources, _, _) in splits.items():  # only now the voxel data
+        responses[split] = gather_responses(sources, masks.ijk, volumes[split], split)
         bad = ~np.isfinite(responses[split])
         if bad.any():
             # NaN betas inside a mask usually mean the mask extends past the brain.
@@ -361,11 +370,6 @@ def import_study(
                 f"of ROI {masks.roi[v]}",
                 sources[0].path,
             )
-    if stimuli["train"].shape[1:] != stimuli["test"].shape[1:]:
-        raise InputError(
-            f"image size {stimuli['test'].shape[1:3]} differs from the training images' {stimuli['train'].shape[1:3]}",
-            Path(stimuli_test),
-        )
 
     x, y = lightbox_xy(masks.ijk)
     voxels = {
