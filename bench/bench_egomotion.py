@@ -56,11 +56,10 @@ def step_flops(net, make_batch, precision: FastPath) -> float:
 
 def precisions() -> list[tuple[str, FastPath, bool]]:
     """(label, path, native) for every precision worth timing here."""
-    caps = capabilities("cpu")
-    out = [("float32", FastPath("float32", False, "plain"), True),
-           ("float32 + channels_last", FastPath("float32", True, "channels_last"), True),
-           ("bfloat16 + channels_last", FastPath("bfloat16", True, "autocast"), caps.native_bf16)]
-    return out
+    native_bf16 = capabilities("cpu").native_bf16
+    return [("float32", FastPath("float32", False, "plain"), True),
+            ("float32 + channels_last", FastPath("float32", True, "channels_last"), True),
+            ("bfloat16 + channels_last", FastPath("bfloat16", True, "autocast"), native_bf16)]
 
 
 def timed_pretrain(run, iterations: int) -> float:
@@ -112,17 +111,17 @@ def main(argv=None) -> int:
                                                         precision=path, progress=False), n)
         pairs_s = a.batch / sec
         share = per_pair * pairs_s / rates[path.dtype]
-        mark = " <- fast path" if (path.dtype, path.channels_last) == (chosen.dtype, chosen.channels_last) else ""
-        rows.append((label, pairs_s))
+        is_fast = (path.dtype, path.channels_last) == (chosen.dtype, chosen.channels_last)
+        mark = " <- fast path" if is_fast else ""
+        rows.append((is_fast, pairs_s))
         print(f"  digits {label:<26} {pairs_s:8.1f} pairs/s  {per_pair * pairs_s / 1e9:6.1f} GFLOP/s  "
               f"{100 * share:5.1f}% of the {path.dtype} matmul rate{'' if native else ' (emulated)'}{mark}"
               f"  -> 5M pairs in {5e6 / pairs_s / 3600:.1f} h")
         if mark:
             checks.append(Check(f"digit step share of {path.dtype} matmul rate", share, TARGET_SHARE, fmt=".2f"))
-    best = max(rows, key=lambda r: r[1])
-    fast_rate = dict(rows)[[lbl for lbl, pth, _ in precisions()
-                            if (pth.dtype, pth.channels_last) == (chosen.dtype, chosen.channels_last)][0]]
-    checks.append(Check("fast path pairs/s over the fastest measured", fast_rate / best[1], 0.95, fmt=".2f"))
+    fast_rate = next(rate for is_fast, rate in rows if is_fast)
+    best = max(rate for _, rate in rows)
+    checks.append(Check("fast path pairs/s over the fastest measured", fast_rate / best, 0.95, fmt=".2f"))
 
     from features.egomotion.natural import load_natural_images
 

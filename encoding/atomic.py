@@ -38,13 +38,18 @@ def atomic_directory(out: str | Path, force: bool = False) -> Iterator[Path]:
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    _publish(tmp, out)
+
+
+def _publish(built: Path, out: Path) -> None:
+    """Rename the finished ``built`` directory to ``out``, replacing an old ``out`` (``force``)."""
     if out.exists():
         trash = out.parent / f".{out.name}.old-{os.getpid()}"
         os.replace(out, trash)
-        os.replace(tmp, out)
+        os.replace(built, out)
         shutil.rmtree(trash, ignore_errors=True)
     else:
-        os.replace(tmp, out)
+        os.replace(built, out)
 
 
 @contextlib.contextmanager
@@ -96,10 +101,4 @@ def resumable_directory(out: str | Path, settings: dict, force: bool = False) ->
             tmp.write_text(json.dumps(wanted, indent=1) + "\n")
     yield partial
     recorded.unlink()  # killed before the rename below, the next run starts over: safe, not lost silently
-    if out.exists():
-        trash = out.parent / f".{out.name}.old-{os.getpid()}"
-        os.replace(out, trash)
-        os.replace(partial, out)
-        shutil.rmtree(trash, ignore_errors=True)
-    else:
-        os.replace(partial, out)
+    _publish(partial, out)

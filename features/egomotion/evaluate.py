@@ -187,8 +187,7 @@ def finetune_digits(
     total = len(bases) * len(n_labels) * runs
     bar = tqdm(total=total, desc="finetune", disable=not progress)
     for method, base in bases.items():
-        todo = [(n, r) for n in n_labels for r in range(runs) if (method, int(n), r) not in done]
-        if base is not None and todo:
+        if base is not None and any((method, int(n), r) not in done for n in n_labels for r in range(runs)):
             start = time.perf_counter()
             f_pool = extract_features(base, train_images[pool], device=device, precision=precision, progress=progress,
                                       desc=f"features {method}")

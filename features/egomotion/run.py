@@ -17,9 +17,7 @@ Output folders are written atomically (:func:`encoding.atomic.atomic_directory`)
 """
 from __future__ import annotations
 
-import hashlib
 import math
-import shutil
 import time
 from dataclasses import asdict
 from pathlib import Path
@@ -85,16 +83,13 @@ def _pretrain_digits(a) -> None:
                 seed=a.seed, device=a.device, precision=precision, progress=not a.quiet,
                 optimizer=protocol.optimizer, schedule=SCHEDULES[protocol.schedule], checkpoints=checkpoints,
             )
-            part = work / f".{name}.tmp"
-            shutil.rmtree(part, ignore_errors=True)
-            part.mkdir()
-            torch.save(result.net.base.state_dict(), part / "bcnn.pt")
-            torch.save(result.net.state_dict(), part / "siamese.pt")
-            summary = result.summary()
-            summary.update(data_source=data.source, data_note=data.note, budget=budget.to_dict(),
-                           protocol=protocol.to_dict())
-            write_json(part / "pretrain.json", summary)
-            part.rename(folder)  # a method is done when its folder is there, whole
+            with atomic_directory(folder) as part:  # a method is done when its folder is there, whole
+                torch.save(result.net.base.state_dict(), part / "bcnn.pt")
+                torch.save(result.net.state_dict(), part / "siamese.pt")
+                summary = result.summary()
+                summary.update(data_source=data.source, data_note=data.note, budget=budget.to_dict(),
+                               protocol=protocol.to_dict())
+                write_json(part / "pretrain.json", summary)
             checkpoints.path.unlink(missing_ok=True)
             final = {k: round(v, 3) for k, v in result.history[-1].items() if k not in ("iteration", "seconds")}
             say(f"pretrained {name}: {result.pairs_seen} pairs in {result.seconds:.0f} s; last {final}")
@@ -102,10 +97,6 @@ def _pretrain_digits(a) -> None:
 
 
 # ----------------------------------------------------------------------------- finetune
-
-
-def _sha256(path: Path) -> str:
-    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def _pretrained_folders(path: Path) -> list[tuple[Path, dict]]:
@@ -136,6 +127,8 @@ def run_finetune(a) -> None:
 
 
 def _finetune_digits(a, found) -> None:
+    from features.convnet import file_sha256
+
     from .evaluate import FinetuneRun, Training, finetune_digits
     from .mnist import allowed_budgets, load_digit_data
     from .networks import digit_bcnn
@@ -180,7 +173,7 @@ def _finetune_digits(a, found) -> None:
     settings = {"command": "finetune", "data": "digits", "data_source": data.source, "methods": list(bases),
                 "n_labels": n_labels, "runs": a.runs, "n_test": len(test_y), "training": asdict(training),
                 "precision": precision.to_dict(), "seed": a.seed, "pretrained": str(Path(a.pretrained).resolve()),
-                "pretrained_sha256": {m: _sha256(f / "bcnn.pt") for f, i in found for m in [i["method"]]}}
+                "pretrained_sha256": {i["method"]: file_sha256(f / "bcnn.pt") for f, i in found}}
     with resumable_directory(a.out, settings, force=a.force) as work:
         progress_file = work / "runs.json"
         done = {}

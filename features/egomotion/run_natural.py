@@ -9,7 +9,6 @@ Finetuning probes each conv layer with linear classifiers (Table 2.2 analogue).
 from __future__ import annotations
 
 import json
-import shutil
 
 import torch
 
@@ -95,18 +94,19 @@ def _write_natural_pretraining(a, work, result, budget, train, heldout, ranges, 
         "budget": budget.to_dict(),
         "seconds": round(result.seconds, 1),
     }
-    folder = work / "egomotion"
-    shutil.rmtree(folder, ignore_errors=True)  # a run killed while writing it wrote part of it
-    folder.mkdir()
-    torch.save(full.state_dict(), folder / "caffenet.pt")
-    torch.save(result.net.state_dict(), folder / "siamese.pt")
-    write_json(folder / "caffenet.json", sidecar)
-    summary = result.summary()
-    summary.update(data_source=train.source, data_note=train.note, heldout_note=heldout.note, budget=budget.to_dict(),
-                   heldout_transformation_accuracy=accuracy, heldout_pairs=a.heldout_pairs, chance=1 / ranges.bins)
-    write_json(folder / "pretrain.json", summary)
-    write_csv(folder / "transformation_accuracy.csv",
-              [{"dimension": k, "accuracy": v, "chance": 1 / ranges.bins, "pairs": a.heldout_pairs} for k, v in accuracy.items()])
+    # the whole folder, or none of it (force: a run killed after writing it but before finishing resumes here)
+    with atomic_directory(work / "egomotion", force=True) as folder:
+        torch.save(full.state_dict(), folder / "caffenet.pt")
+        torch.save(result.net.state_dict(), folder / "siamese.pt")
+        write_json(folder / "caffenet.json", sidecar)
+        summary = result.summary()
+        summary.update(data_source=train.source, data_note=train.note, heldout_note=heldout.note,
+                       budget=budget.to_dict(), heldout_transformation_accuracy=accuracy, heldout_pairs=a.heldout_pairs,
+                       chance=1 / ranges.bins)
+        write_json(folder / "pretrain.json", summary)
+        write_csv(folder / "transformation_accuracy.csv",
+                  [{"dimension": k, "accuracy": v, "chance": 1 / ranges.bins, "pairs": a.heldout_pairs}
+                   for k, v in accuracy.items()])
     say("caffenet.json: " + json.dumps({k: sidecar[k] for k in ("trained", "untrained", "train_input")}, indent=1))
 
 
