@@ -58,17 +58,15 @@ def make_images(n: int, size: int = 256, seed: int = 0) -> np.ndarray:
         for name in ("astronaut", "chelsea", "coffee", "rocket", "hubble_deep_field", "immunohistochemistry", "colorwheel")
     ]
     photos = [p[..., :3] for p in photos if p.ndim == 3]
-    rng = np.random.default_rng(seed)
+    from bench.common import random_square_crops
+
+    flips = np.random.default_rng(seed + 1)
     out = np.empty((n, size, size, 3), np.uint8)
-    for i in range(n):
-        photo = photos[i % len(photos)]
-        h, w = photo.shape[:2]
-        side = int(rng.integers(min(h, w) // 3, min(h, w) + 1))
-        top, left = int(rng.integers(0, h - side + 1)), int(rng.integers(0, w - side + 1))
-        crop = torch.from_numpy(np.ascontiguousarray(photo[top : top + side, left : left + side])).permute(2, 0, 1)[None]
+    for i, square in random_square_crops(photos, n, seed):
+        crop = torch.from_numpy(square).permute(2, 0, 1)[None]
         crop = torch.nn.functional.interpolate(crop, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
         img = crop[0].permute(1, 2, 0).numpy()
-        out[i] = img[:, ::-1] if rng.random() < 0.5 else img
+        out[i] = img[:, ::-1] if flips.random() < 0.5 else img
     return out
 
 
@@ -171,22 +169,6 @@ def _run_phase(args: list[str], replaces: Path | None = None) -> dict:
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def append_results(lines: list[str]) -> None:
-    """Add ``lines`` at the end of the "## Extraction" section of bench/RESULTS.md."""
-    path = ROOT / "bench" / "RESULTS.md"
-    text = path.read_text() if path.exists() else "# Benchmark results\n"
-    heading = "## Extraction"
-    entry = "\n".join(lines) + "\n"
-    if heading not in text:
-        text = text.rstrip("\n") + f"\n\n{heading}\n\n{entry}"
-    else:
-        head, rest = text.split(heading, 1)
-        nxt = rest.find("\n## ")
-        section, tail = (rest, "") if nxt < 0 else (rest[:nxt], rest[nxt:])
-        text = head + heading + section.rstrip("\n") + "\n\n" + entry + tail
-    path.write_text(text)
-
-
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--size", choices=list(SIZES), default="small")
@@ -272,7 +254,9 @@ def main() -> int:
         print(line)
     if not a.no_results:
         stamp = datetime.datetime.now().strftime("%Y-%m-%d %H:%M")
-        append_results([f"- {stamp} `bench/bench_extraction.py --size {a.size}`: {line}" for line in lines])
+        from bench.common import append_results
+
+        append_results("Extraction", [f"- {stamp} `bench/bench_extraction.py --size {a.size}`: {line}" for line in lines])
     if not a.keep:
         for d in dirs:
             shutil.rmtree(d, ignore_errors=True)

@@ -51,7 +51,7 @@ import numpy as np  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from bench.common import cpu_model, measure, mib  # noqa: E402
+from bench.common import append_results, cpu_model, measure, mib, random_square_crops  # noqa: E402
 
 TARGET_RATIO = 3.0
 TARGET_R = 0.99
@@ -72,15 +72,9 @@ def make_images(n: int, size: int, seed: int = 0) -> np.ndarray:
     photos = [skimage.data.astronaut(), skimage.data.chelsea(), skimage.data.coffee(), skimage.data.rocket(),
               skimage.data.hubble_deep_field(), skimage.data.immunohistochemistry(),
               np.stack([skimage.data.camera()] * 3, axis=-1)]
-    rng = np.random.default_rng(seed)
     out = np.empty((n, size, size, 3), np.uint8)
-    for i in range(n):
-        photo = photos[i % len(photos)]
-        h, w = photo.shape[:2]
-        side = int(rng.integers(min(h, w) // 3, min(h, w) + 1))
-        top, left = int(rng.integers(0, h - side + 1)), int(rng.integers(0, w - side + 1))
-        crop = Image.fromarray(np.ascontiguousarray(photo[top:top + side, left:left + side]))
-        out[i] = np.asarray(crop.resize((size, size), Image.BICUBIC))
+    for i, crop in random_square_crops(photos, n, seed):
+        out[i] = np.asarray(Image.fromarray(crop).resize((size, size), Image.BICUBIC))
     return out
 
 
@@ -145,21 +139,6 @@ def best_of(fn, *args):
 def columnwise_r(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     a, b = a - a.mean(0), b - b.mean(0)
     return (a * b).sum(0) / np.sqrt((a * a).sum(0) * (b * b).sum(0))
-
-
-def append_results(lines: list[str]) -> None:
-    """Add ``lines`` at the end of the "## Gabor" section of bench/RESULTS.md."""
-    path = ROOT / "bench" / "RESULTS.md"
-    text = path.read_text() if path.exists() else "# Benchmark results\n"
-    heading, entry = "## Gabor", "\n".join(lines) + "\n"
-    if heading not in text:
-        text = text.rstrip("\n") + f"\n\n{heading}\n\n{entry}"
-    else:
-        head, rest = text.split(heading, 1)
-        nxt = rest.find("\n## ")
-        section, tail = (rest, "") if nxt < 0 else (rest[:nxt], rest[nxt:])
-        text = head + heading + section.rstrip("\n") + "\n\n" + entry + tail
-    path.write_text(text)
 
 
 def main() -> int:
@@ -229,7 +208,7 @@ def main() -> int:
     lines += ["", *summary, *overall, f"(load average at end {os.getloadavg()[0]:.1f})"]
     print("\n".join(summary + overall))
     if not args.no_results:
-        append_results(lines)
+        append_results("Gabor", lines)
         print("appended to bench/RESULTS.md")
     return 0 if passed_e2e and passed_proj else 1
 

@@ -36,7 +36,9 @@ from sklearn.model_selection import KFold
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench.common import Check, cpu_model, matmul_rate, measure, mib, summary_line  # noqa: E402
-from encoding.ridge import RidgeCV, _gram_blocks, default_alphas, kfold_splits, pearson_r  # noqa: E402
+from encoding.ridge import RidgeCV, default_alphas, kfold_splits  # noqa: E402
+from encoding.ridge.kernels import _gram_blocks  # noqa: E402
+from encoding.stats import pearson_r  # noqa: E402
 
 N_TRAIN, N_TEST, N_FOLDS = 1260, 126, 5
 SIZES = {

@@ -34,8 +34,8 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
 
-    from synthetic_fmri.photos import load_library
-    from synthetic_fmri.stimuli import generate_stimuli
+    from features.photos import load_library
+    from features.stimuli import generate_stimuli
 
     start = time.perf_counter()
     load_library()

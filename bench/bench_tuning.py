@@ -43,7 +43,7 @@ def peak_rss_mb() -> float:
 
 
 def child_tuning(fit: Path, n: int, out: Path) -> dict:
-    from encoding.tuning import run_tuning
+    from encoding.jobs.tuning import run_tuning
 
     run_tuning(fit, out, n_images=n, batch_size=BATCH)
     info = json.loads((out / "tuning.json").read_text())
@@ -56,7 +56,8 @@ def child_raw(fit: Path, n: int) -> dict:
 
     from encoding.report import load_fit
     from encoding.study import load_study
-    from encoding.tuning import open_collection, rebuild_source
+    from features.collections import open_collection
+    from features.rebuild import rebuild_source
 
     fit_dir = load_fit(fit)
     study = load_study(fit_dir.meta["study"])
@@ -85,7 +86,7 @@ def run_child(kind: str, fit: Path, n: int, out: Path) -> dict:
 
 
 def build_fit(root: Path) -> Path:
-    from encoding.cli import main
+    from encoding.jobs.cli import main
 
     study, store, fit = root / "S", root / "F_alexnet", root / "FIT"
     for argv in (

@@ -17,6 +17,7 @@ import subprocess
 import threading
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Callable
 
 import psutil
@@ -144,3 +145,31 @@ def summary_line(title: str, checks: list[Check], details: str = "") -> str:
 
 def mib(n_bytes: float) -> str:
     return f"{n_bytes / 2**20:.0f} MiB"
+
+
+def append_results(section: str, lines: list[str]) -> None:
+    """Add ``lines`` at the end of the ``## section`` of bench/RESULTS.md (the section made if missing)."""
+    path = Path(__file__).resolve().parent / "RESULTS.md"
+    text = path.read_text() if path.exists() else "# Benchmark results\n"
+    heading, entry = f"## {section}", "\n".join(lines) + "\n"
+    if heading not in text:
+        text = text.rstrip("\n") + f"\n\n{heading}\n\n{entry}"
+    else:
+        head, rest = text.split(heading, 1)
+        nxt = rest.find("\n## ")
+        section_text, tail = (rest, "") if nxt < 0 else (rest[:nxt], rest[nxt:])
+        text = head + heading + section_text.rstrip("\n") + "\n\n" + entry + tail
+    path.write_text(text)
+
+
+def random_square_crops(photos: list, n: int, seed: int = 0):
+    """``n`` random square crops (a third to all of the shorter side) of ``photos`` in turn: (i, uint8 crop)."""
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    for i in range(n):
+        photo = photos[i % len(photos)]
+        h, w = photo.shape[:2]
+        side = int(rng.integers(min(h, w) // 3, min(h, w) + 1))
+        top, left = int(rng.integers(0, h - side + 1)), int(rng.integers(0, w - side + 1))
+        yield i, np.ascontiguousarray(photo[top : top + side, left : left + side])

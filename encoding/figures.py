@@ -295,7 +295,8 @@ def write_figures(fit: str | Path, out: str | Path, study: str | Path | None = N
         Output directory, written atomically: ``accuracy_map.{png,svg}``,
         ``layer_map.{png,svg}``, ``figures.json`` and, with a mask,
         ``accuracy_map.nii.gz`` (test r, NaN where not fitted) and
-        ``layer_map.nii.gz`` (1-based index into ``spaces``, 0 = not fitted).
+        ``layer_map.nii.gz`` (1-based index into ``spaces``, 0 = not fitted); with a mask in MNI152
+        space and nilearn, ``brain_{glass,slices,surface}_{test_r,best_space}.png`` (:mod:`encoding.brain`).
     study : path, optional
         Study directory for the flatmap positions (default: fit.json's ``study``).
     force : bool
@@ -345,6 +346,9 @@ def write_figures(fit: str | Path, out: str | Path, study: str | Path | None = N
             "nifti": nifti,
             "note": "" if study_obj.mask is not None else "study has no mask.nii.gz: no NIfTI maps written",
         }
+        from .brain import write_brain_figures  # glass brain, slices, surface: MNI152 studies, with nilearn
+
+        summary["brain"] = write_brain_figures(data, study_obj, tmp, name=name)
         (tmp / "figures.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(f"wrote {out}: accuracy_map and layer_map (.png, .svg{', .nii.gz' if nifti else ''}); "
           f"{summary['n_fitted']} of {summary['n_voxels']} voxels fitted, {summary['n_significant']} significant")

@@ -15,6 +15,8 @@ import sys
 from importlib.metadata import PackageNotFoundError, version
 from importlib.util import find_spec
 
+import numpy as np
+
 REQUIRED = ("numpy", "scipy", "scikit-learn", "torch", "torchvision", "nibabel", "matplotlib", "tqdm", "scikit-image")
 # distribution name -> module that must import: the Dask engine, the benchmarks' peers, the brain figures
 OPTIONAL = {"dask": "dask", "distributed": "distributed", "himalaya": "himalaya", "pymoten": "moten",
@@ -26,6 +28,17 @@ def package_version(name: str) -> str | None:
         return version(name)
     except PackageNotFoundError:
         return None
+
+
+def versions() -> dict:
+    """The versions a result depends on, as ``fit.json`` and a feature store's manifest record them."""
+    import scipy
+    import torch
+    import torchvision
+
+    return {"pixels2voxels": package_version("pixels2voxels") or "unknown", "python": platform.python_version(),
+            "numpy": np.__version__, "scipy": scipy.__version__, "torch": torch.__version__,
+            "torchvision": torchvision.__version__, "platform": platform.platform()}
 
 
 def _importable(module: str) -> bool:

@@ -17,6 +17,8 @@ its true SNR is the ratio of their standard deviations, and that is what
 
 Voxels that are not finite everywhere, or constant over all presentations
 (see :func:`usable_voxels`), get NaN in every result.
+
+Over 400 lines: one family of repeatability statistics sharing one streaming scheme over voxel blocks.
 """
 from __future__ import annotations
 
@@ -263,11 +265,7 @@ def usable_voxels(responses, chunk_size: int | None = None) -> np.ndarray:
 def noise_variance(responses, chunk_size: int | None = None) -> np.ndarray:
     """Noise variance: the mean over images of the across-repeat variance (ddof=1).
 
-    Parameters
-    ----------
-    responses : array (R, N, V)
-    chunk_size : int, optional
-        Voxels converted to float64 at a time.
+    ``responses`` (R, N, V) and ``chunk_size`` as in :func:`usable_voxels`.
 
     Returns
     -------
@@ -280,11 +278,7 @@ def noise_variance(responses, chunk_size: int | None = None) -> np.ndarray:
 def signal_variance(responses, chunk_size: int | None = None) -> np.ndarray:
     """Signal variance: variance over images (ddof=1) of the repeat mean minus noise_var / R.
 
-    Parameters
-    ----------
-    responses : array (R, N, V)
-    chunk_size : int, optional
-        Voxels converted to float64 at a time.
+    ``responses`` (R, N, V) and ``chunk_size`` as in :func:`usable_voxels`.
 
     Returns
     -------
@@ -302,11 +296,7 @@ def snr(responses, chunk_size: int | None = None) -> np.ndarray:
     generator's ``snr`` (``response = snr * signal + noise`` with unit-variance
     signal and noise) is the same quantity, so this estimate tracks it.
 
-    Parameters
-    ----------
-    responses : array (R, N, V)
-    chunk_size : int, optional
-        Voxels converted to float64 at a time.
+    ``responses`` (R, N, V) and ``chunk_size`` as in :func:`usable_voxels`.
 
     Returns
     -------
@@ -448,10 +438,8 @@ def reliability(responses, method: str = "anova", n_permutations: int = 1000, se
         As in :func:`p_snr`.
     bias_correction : bool
         As in :func:`explainable_variance`.
-    chunk_size : int, optional
-        Voxels converted to float64 at a time.
-    progress : bool
-        Show a progress bar over voxel blocks.
+    chunk_size, progress
+        As in :func:`p_snr`.
 
     Returns
     -------

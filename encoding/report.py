@@ -10,6 +10,8 @@ and measure, so both measures see the same resamples).
 :func:`roi_table` is pure (tables in, :class:`ROITable` out); :func:`write_report`
 reads fit directories and writes ``table.csv``, ``table.md``, ``table.tex``,
 ``bars.png``/``bars.svg`` and ``report.json`` atomically.
+
+Over 400 lines: one table and the fit directory it is read from.
 """
 from __future__ import annotations
 
@@ -22,6 +24,7 @@ import numpy as np
 
 from .atomic import atomic_directory
 from .errors import InputError
+from .study import read_directory_json
 from .tsv import read_tsv
 
 DEFAULT_ROIS = ("V1", "V2", "V3", "V4", "LO", "OFA", "FFA", "EBA", "PPA")
@@ -105,15 +108,8 @@ FIT_REQUIRED = ("voxel", "roi", "stationary", "best_space", "test_r", "significa
 def load_fit(path: str | Path) -> FitDirectory:
     """Read ``fit.json`` and ``voxels.tsv`` of a fit directory (InputError naming the file)."""
     path = Path(path)
-    if not path.is_dir():
-        raise InputError("fit directory does not exist", path)
     meta_file = path / "fit.json"
-    if not meta_file.is_file():
-        raise InputError("file is missing", meta_file)
-    try:
-        meta = json.loads(meta_file.read_text())
-    except json.JSONDecodeError as exc:
-        raise InputError(f"is not valid JSON ({exc})", meta_file) from None
+    meta = read_directory_json(meta_file, "fit directory")
     if "n_test" not in meta:
         raise InputError("missing key 'n_test' (needed for the significance cutoff)", meta_file)
     voxels = read_tsv(path / "voxels.tsv", required=FIT_REQUIRED)

@@ -170,7 +170,8 @@ def as_rgb(images: np.ndarray, source: object = "images") -> np.ndarray:
     return images
 
 
-def _read_categories(path: Path, n_train: int, n_test: int) -> Categories:
+def read_categories(path: Path, n_train: int, n_test: int) -> Categories:
+    """``categories.tsv``: ``split`` (train/test), ``index`` (0-based), one 0/1 column per category."""
     table = read_tsv(path, required=("split", "index"))
     names = [c for c in table if c not in ("split", "index")]
     if not names:
@@ -194,21 +195,26 @@ def _read_categories(path: Path, n_train: int, n_test: int) -> Categories:
     return Categories(names=names, train=out["train"], test=out["test"])
 
 
+def read_directory_json(meta_file: Path, what: str) -> dict:
+    """The JSON file that marks a directory (``study.json``, ``fit.json``); InputError naming what is wrong."""
+    if not meta_file.parent.is_dir():
+        raise InputError(f"{what} does not exist", meta_file.parent)
+    if not meta_file.is_file():
+        raise InputError("file is missing", meta_file)
+    try:
+        return json.loads(meta_file.read_text())
+    except json.JSONDecodeError as exc:
+        raise InputError(f"is not valid JSON ({exc})", meta_file) from None
+
+
 def load_study(path: str | Path, mmap: bool = True) -> Study:
     """Load and validate a study directory.
 
     Raises :class:`InputError` naming the file for anything missing or malformed.
     """
     path = Path(path)
-    if not path.is_dir():
-        raise InputError("study directory does not exist", path)
     meta_file = path / "study.json"
-    if not meta_file.is_file():
-        raise InputError("file is missing", meta_file)
-    try:
-        meta = json.loads(meta_file.read_text())
-    except json.JSONDecodeError as exc:
-        raise InputError(f"is not valid JSON ({exc})", meta_file) from None
+    meta = read_directory_json(meta_file, "study directory")
     for key in ("name", "format_version", "rois"):
         if key not in meta:
             raise InputError(f"missing key {key!r}", meta_file)
@@ -225,7 +231,7 @@ def load_study(path: str | Path, mmap: bool = True) -> Study:
     voxels["roi"] = np.asarray(voxels["roi"]).astype(str).astype(object)
     categories = None
     if (path / "categories.tsv").is_file():
-        categories = _read_categories(
+        categories = read_categories(
             path / "categories.tsv", arrays["stimuli_train"].shape[0], arrays["stimuli_test"].shape[0]
         )
     truth = None

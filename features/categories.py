@@ -3,7 +3,7 @@
 One 0/1 column per category, saying whether the category is visible in the
 image (Naselaris et al. 2009 style semantic baseline, as used by "Pixels to
 Voxels"). The labels come with the study (``categories.tsv``) or, for an
-embedded collection, from :mod:`synthetic_fmri.stimuli`.
+embedded collection, from :mod:`features.stimuli`.
 """
 from __future__ import annotations
 

@@ -6,6 +6,8 @@ One small base class, :class:`FeatureSource`, with one subclass per source
 layer need fit in memory. :func:`extract_study` is what ``p2v extract`` runs;
 :func:`extract_arrays` and :func:`compute_features` serve callers without a
 study directory (tuning, the synthetic-study generator).
+
+Over 400 lines: one extraction loop and its three sources (ConvNet, Gabor, categories), THINGSvision's shape.
 """
 from __future__ import annotations
 
@@ -19,10 +21,11 @@ import numpy as np
 import torch
 
 from encoding.errors import InputError
+from encoding.info import versions
 from encoding.hardware import gabor_fast_path
 
 from .convnet import FAST_PATH_MIN_R, LayeredConvNet, fast_path_agreement, load_convnet
-from .store import DTYPES, FeatureStore, StoreWriter, check_existing, fingerprint
+from .store import DTYPES, MANIFEST, FeatureStore, StoreWriter, check_existing, fingerprint
 
 
 class FeatureSource:
@@ -155,6 +158,7 @@ def make_source(
     fast: bool = False,
     image_size: int | None = None,
     compute_dtype: str | None = None,
+    aspect: str = "stretch",
 ) -> FeatureSource:
     """The source for ``model``: gabor, or a ConvNet (alexnet, caffenet, any torchvision model)."""
     if model == "categories":
@@ -163,7 +167,8 @@ def make_source(
         if image_size is None:
             raise InputError("gabor needs the image size")
         return GaborSource(image_size, device=device, fast=fast, compute_dtype=compute_dtype)
-    net = load_convnet(model, weights=weights, seed=seed, layers=layers, device=device, compute_dtype=compute_dtype)
+    net = load_convnet(model, weights=weights, seed=seed, layers=layers, device=device, compute_dtype=compute_dtype,
+                       aspect=aspect)
     return ConvNetSource(net, fast=fast or compute_dtype is not None)
 
 
@@ -201,18 +206,6 @@ def _check_images(parts: Sequence[np.ndarray]) -> None:
             raise InputError(f"images must be uint8 (N, H, W, 3) RGB, got {part.dtype} {part.shape}")
     if len({p.shape[1:] for p in parts}) > 1:
         raise InputError(f"all images must have one size, got {[p.shape[1:3] for p in parts]}")
-
-
-def _versions() -> dict:
-    from importlib.metadata import PackageNotFoundError, version
-
-    out = {}
-    for package in ("pixels2voxels", "torch", "torchvision", "numpy"):
-        try:
-            out[package] = version(package)
-        except PackageNotFoundError:
-            out[package] = "unknown"
-    return out
 
 
 def _peak_memory(device: str) -> str:
@@ -286,7 +279,7 @@ def extract_images(
         **prepared,
         notes=list(dict.fromkeys(source.notes)),  # a source reused for several stores adds its notes once
         created=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        versions=_versions(),
+        versions=versions(),
         device=str(device),
         **(extra or {}),
     )
@@ -346,6 +339,16 @@ def compute_features(
     return result
 
 
+def check_extraction_request(out: Path, dtype: str, batch_size: int, force: bool) -> None:
+    """What can be refused before a network is built or an image read."""
+    if dtype not in DTYPES:
+        raise InputError(f"dtype {dtype!r} is not one of {', '.join(DTYPES)}")
+    if batch_size < 1:
+        raise InputError(f"--batch-size must be at least 1, got {batch_size}")
+    if out.exists() and not force and not (out.is_dir() and (out / MANIFEST).is_file()):
+        raise InputError("exists and is not a feature store; pass --force to replace it", out)
+
+
 def extract_study(
     study,
     model: str,
@@ -361,6 +364,7 @@ def extract_study(
     checkpoint_seconds: float = 2.0,
     on_checkpoint: Callable[[int], None] | None = None,
     compute_dtype: str | None = None,
+    aspect: str = "stretch",
 ) -> FeatureStore:
     """``p2v extract``: the images of a study -> a feature store at ``out``.
 
@@ -371,14 +375,15 @@ def extract_study(
     """
     from encoding.study import Study, load_study
 
+    out = Path(out)
+    check_extraction_request(out, dtype, batch_size, force)
     if not isinstance(study, Study):
         study = load_study(study)
-    out = Path(out)
     extra = {"study": {"name": study.name, "path": str(Path(study.path).resolve()) if study.path else None}}
     if model == "categories":
         return _extract_categories(study, out, dtype=dtype, force=force, extra=extra)
     source = make_source(model, weights, seed, layers, device, fast, image_size=int(study.stimuli_train.shape[1]),
-                         compute_dtype=compute_dtype)
+                         compute_dtype=compute_dtype, aspect=aspect)
     return extract_images(
         (study.stimuli_train, study.stimuli_test),
         source,
@@ -436,7 +441,7 @@ def _extract_categories(study, out: Path, dtype: str, force: bool, extra: dict) 
         fast_path=None,
         notes=[],
         created=datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        versions=_versions(),
+        versions=versions(),
         device="cpu",
         **extra,
     )

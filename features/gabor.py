@@ -34,6 +34,8 @@ channel covers much of the image, and elsewhere a gather of each position's
 window followed by one batched matmul per frequency: all orientations at a
 position share the window, and small, high-frequency wavelets (most of the
 channels) touch a few hundred of the 16,384 pixels of a 128 x 128 image.
+
+Over 400 lines: one pyramid, its filter bank and the dense and patch paths that must give the same energies.
 """
 from __future__ import annotations
 

@@ -12,6 +12,8 @@ rows are written in chunks into preallocated ``.npy`` files through short-lived
 memory maps (a layer never has to fit in memory), and ``manifest.json`` records
 ``rows_done`` after the data are flushed, so a killed extraction resumes where
 it stopped. Only a complete store is renamed to its final name.
+
+Over 400 lines: one format, its writer and its reader, which must agree line by line.
 """
 from __future__ import annotations
 

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from encoding.cli import main
+from encoding.jobs.cli import main
 
 
 def _edit_json(path: Path, **changes):

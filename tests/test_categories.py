@@ -63,7 +63,7 @@ def test_labels_to_features():
 
 
 def test_embedded_stimulus_labels_become_features():
-    from synthetic_fmri.stimuli import CATEGORY_NAMES, generate_stimuli
+    from features.stimuli import CATEGORY_NAMES, generate_stimuli
 
     stimuli = generate_stimuli(4, size=32, seed=0)
     features = labels_to_features(stimuli.labels)

@@ -17,7 +17,8 @@ import torchvision
 from encoding.errors import InputError
 from encoding.hardware import fast_path
 from features.caffenet import CAFFENET_LAYERS, CaffeNet
-from features.convnet import ALEXNET_LAYERS, FAST_PATH_MIN_R, fast_path_agreement, load_convnet, state_dict_sha256
+from features.convnet import FAST_PATH_MIN_R, fast_path_agreement, load_convnet
+from features.weights import ALEXNET_LAYERS, state_dict_sha256
 
 MEAN = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
 STD = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
@@ -136,6 +137,30 @@ def test_preprocessing_resizes_whole_image(alexnet):
     # the white quarter stays a quarter of the width: upsampling 128 -> 224 blends input columns 95 and 96
     # only into output columns 167 and 168, the two that may land on either side of the mean
     assert abs(int((x[0, 0, 0] > 0).sum()) - 56) <= 2
+
+
+def test_padding_keeps_the_aspect_ratio():
+    """``pad``: a 64 x 128 image sits centred in a 128 x 128 square of the ImageNet mean (0 after normalising)."""
+    from features.convnet import Preprocessing
+
+    image = np.full((1, 64, 128, 3), 255, np.uint8)
+    square = Preprocessing(128, aspect="pad")(image)  # input 128: the square needs no resize
+    assert square.shape == (1, 3, 128, 128)
+    white = ((1 - MEAN) / STD)[0, :, 0, 0]
+    mean_colour = (torch.tensor([round(255 * m) for m in MEAN.flatten().tolist()]) / 255 - MEAN.flatten()) / STD.flatten()
+    torch.testing.assert_close(square[0, :, 32:96].amin((1, 2)), white, rtol=0, atol=0)  # the image, whole
+    torch.testing.assert_close(square[0, :, 32:96].amax((1, 2)), white, rtol=0, atol=0)
+    for band in (square[0, :, :32], square[0, :, 96:]):  # the padding: within rounding of the mean, |x| < 0.5/255/std
+        assert torch.equal(band.amin((1, 2)), band.amax((1, 2)))
+        torch.testing.assert_close(band[:, 0, 0], mean_colour.float(), rtol=0, atol=1e-6)
+        assert float(band.abs().max()) < 0.5 / 255 / float(STD.min())
+    stretched = Preprocessing(128)(image)
+    assert bool((stretched == white.view(3, 1, 1)).all())  # stretching fills the square with the image
+    # a square image is the same either way
+    sq = np.random.default_rng(0).integers(0, 256, (2, 50, 50, 3), dtype=np.uint8)
+    assert torch.equal(Preprocessing(96, aspect="pad")(sq), Preprocessing(96)(sq))
+    with pytest.raises(InputError, match="--resize must be one of stretch, pad"):
+        Preprocessing(96, aspect="crop")
 
 
 @pytest.mark.parametrize("name", ["alexnet", "caffenet"])

@@ -9,11 +9,11 @@ import distributed  # the test extra has it: missing, this module fails rather t
 import numpy as np
 import pytest
 
-from encoding.cli import main
-from encoding.distributed import default_voxel_batch, fit_spaces
+from encoding.jobs.cli import main
+from encoding.jobs.distributed import default_voxel_batch, fit_spaces
 from encoding.errors import InputError
 from encoding.model import fit_candidate_spaces
-from encoding.pipeline import fit_study
+from encoding.jobs.pipeline import fit_study
 from encoding.study import load_study
 from encoding.tsv import read_tsv
 

@@ -1,4 +1,4 @@
-"""The whole chain through ``features.egomotion.cli.main`` at a tiny size, and its errors."""
+"""The whole chain through ``encoding.jobs.egomotion.cli.main`` at a tiny size, and its errors."""
 import csv
 import json
 import os
@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from features.caffenet import CaffeNet
-from features.egomotion.cli import main
+from encoding.jobs.egomotion.cli import main
 
 TINY = ["--budget", "quick", "--threads", "1", "--quiet", "--seed", "0"]
 

@@ -215,7 +215,7 @@ def test_nifti_maps_at_ijk(fake):
 
 
 def test_cli_figures_refuses_existing_out(fake, capsys):
-    from encoding.cli import main
+    from encoding.jobs.cli import main
 
     assert main(["figures", "--fit", str(fake["fit"]), "--out", str(fake["paths"].out)]) == 2
     assert "already exists" in capsys.readouterr().err

@@ -6,7 +6,7 @@ import sys
 
 
 def test_cli_and_study_modules_do_not_import_torch():
-    code = ("import sys, encoding, encoding.cli, encoding.study, encoding.tsv, encoding.errors; "
+    code = ("import sys, encoding, encoding.jobs.cli, encoding.study, encoding.tsv, encoding.errors; "
             "print('torch' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "False"
@@ -17,3 +17,22 @@ def test_lazy_ridge_export_is_the_class():
     from encoding.ridge import RidgeCV
 
     assert encoding.RidgeCV is RidgeCV
+
+
+def test_p2v_help_and_every_subcommand_help_load_no_torch():
+    """Each ``p2v <command> --help`` runs in a fresh interpreter: argparse only, torch not imported."""
+    code = (
+        "import sys\n"
+        "from encoding.jobs.cli import build_parser, main\n"
+        "commands = [[]] + [[name] for name in build_parser()._subparsers._group_actions[0].choices]\n"
+        "for argv in commands:\n"
+        "    try:\n"
+        "        main(argv + ['--help'])\n"
+        "    except SystemExit:\n"
+        "        pass\n"
+        "print(len(commands), 'torch' in sys.modules, file=sys.stderr)\n"
+    )
+    err = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stderr
+    n_commands, torch_loaded = err.strip().splitlines()[-1].split()
+    assert int(n_commands) > 8  # the subcommands were found and each asked for its help
+    assert torch_loaded == "False"

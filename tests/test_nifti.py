@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from encoding.errors import InputError
-from encoding.nifti import import_study, lightbox_xy, read_volume, write_volume
+from encoding.importing import import_study, lightbox_xy
+from encoding.nifti import read_volume, write_volume
 from encoding.study import load_study
 from encoding.tsv import write_tsv
 
@@ -150,6 +151,47 @@ def test_overlapping_masks_name_the_second_mask(inputs, tmp_path):
         import_study(**paths, out=tmp_path / "S")
 
 
+@pytest.mark.parametrize("rule", ["first", "drop"])
+def test_overlapping_masks_follow_the_stated_rule(inputs, tmp_path, rule, capsys):
+    """EBA shares (5, 1, 2) with FFA and owns (5, 2, 2): ``first`` gives the shared voxel to FFA, ``drop`` to nobody."""
+    paths, truth = inputs
+    eba = np.zeros(SHAPE, np.uint8)
+    eba[5, 1:3, 2] = 1
+    paths["roi_masks"].append(f"EBA={_save(tmp_path / 'eba.nii.gz', eba)}")
+    study = import_study(**paths, out=tmp_path / "S", overlap=rule)
+    where = {tuple(int(study.voxels[c][v]) for c in "ijk"): study.voxels["roi"][v] for v in range(study.n_voxels)}
+    assert where[(5, 2, 2)] == "EBA"
+    assert where.get((5, 1, 2)) == ("FFA" if rule == "first" else None)
+    n_union = int((truth["v1"] | truth["ffa"] | eba.astype(bool)).sum())
+    assert study.n_voxels == n_union - (rule == "drop")
+    assert load_study(tmp_path / "S").metadata["roi_overlap"] == {"rule": rule, "voxels": 1, "shared": {"FFA&EBA": 1}}
+    assert "1 voxel(s) lie in more than one ROI mask (FFA&EBA 1)" in capsys.readouterr().out
+
+
+def test_categories_table_becomes_the_studys_labels(inputs, tmp_path):
+    paths, truth = inputs
+    rows = {"split": ["train"] * 5 + ["test"] * 3, "index": [4, 3, 2, 1, 0, 2, 1, 0],
+            "face": [1, 0, 0, 1, 0, 1, 1, 0], "place": [0, 1, 0, 0, 1, 0, 0, 1]}
+    write_tsv(tmp_path / "cats.tsv", rows)
+    import_study(**paths, out=tmp_path / "S", categories=tmp_path / "cats.tsv")
+    cats = load_study(tmp_path / "S").categories
+    assert cats.names == ["face", "place"]
+    np.testing.assert_array_equal(cats.train[:, 0], [0, 1, 0, 0, 1])  # rows listed in reverse image order
+    np.testing.assert_array_equal(cats.test[:, 1], [1, 0, 0])
+
+
+def test_a_categories_table_missing_an_image_is_refused_before_any_beta(inputs, tmp_path, monkeypatch):
+    import encoding.importing
+
+    paths, truth = inputs
+    write_tsv(tmp_path / "cats.tsv", {"split": ["train"] * 4 + ["test"] * 3, "index": [0, 1, 2, 3, 0, 1, 2],
+                                      "face": [1, 0, 0, 1, 0, 1, 1]})
+    monkeypatch.setattr(encoding.importing, "gather_responses", lambda *a, **k: pytest.fail("read a beta"))
+    with pytest.raises(InputError, match=r"cats\.tsv: split train must list each index 0..4 once"):
+        import_study(**paths, out=tmp_path / "S", categories=tmp_path / "cats.tsv")
+    assert not (tmp_path / "S").exists()
+
+
 def test_order_length_must_match_volumes(inputs, tmp_path):
     paths, truth = inputs
     _order(paths["order_test"], truth["order_test"][:-1])
@@ -207,7 +249,7 @@ def test_lightbox_panels_do_not_overlap():
 
 
 def test_cli_import_one_line_error(inputs, tmp_path, capsys):
-    from encoding.cli import main
+    from encoding.jobs.cli import main
 
     paths, truth = inputs
     _order(paths["order_test"], truth["order_test"][:-2])

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from encoding.cli import main
+from encoding.jobs.cli import main
 from encoding.tsv import read_tsv
 
 LAYERS = ["conv1", "conv2", "conv3", "conv4", "conv5", "fc6", "fc7"]
@@ -33,6 +33,35 @@ def test_fit_directory_contract(tiny_job):
         assert key in meta
     assert meta["spaces"] == LAYERS and set(meta["alphas"]) == set(LAYERS)
     assert (tiny_job.fit_convnet / "test_r.nii.gz").is_file()
+
+
+def test_every_map_is_on_the_mask_grid_and_holds_its_column(tiny_job):
+    """Each per-voxel measure of voxels.tsv as a NIfTI with the study mask's shape and affine, value for value."""
+    import nibabel as nib
+
+    from encoding.study import load_study
+
+    study = load_study(tiny_job.study)
+    t = read_tsv(tiny_job.fit_convnet / "voxels.tsv")
+    ijk = tuple(np.stack([np.asarray(study.voxels[c]).astype(int) for c in "ijk"]))
+    maps = sorted(p.name for p in tiny_job.fit_convnet.glob("*.nii.gz"))
+    expected = ["best_space", "cv_r", "explained_variance", "p_snr", "p_value", "significant", "snr", "test_r"]
+    assert set(maps) >= {f"{c}.nii.gz" for c in expected}
+    for name in maps:
+        image = nib.load(tiny_job.fit_convnet / name)
+        assert image.shape == study.mask.shape[:3]
+        np.testing.assert_array_equal(image.affine, study.mask.affine)
+    for column in ("test_r", "cv_r", "p_snr"):
+        at_voxels = np.asarray(nib.load(tiny_job.fit_convnet / f"{column}.nii.gz").dataobj)[ijk]
+        np.testing.assert_array_equal(at_voxels, np.asarray(t[column], dtype=float).astype(np.float32))
+    significant = np.asarray(nib.load(tiny_job.fit_convnet / "significant.nii.gz").dataobj)[ijk]
+    fitted = np.array([s != "" for s in t["best_space"]])
+    np.testing.assert_array_equal(significant[fitted], _flag(t["significant"])[fitted].astype(np.float32))
+    assert np.isnan(significant[~fitted]).all()
+    codes = json.loads((tiny_job.fit_convnet / "best_space.json").read_text())["codes"]
+    assert codes == {s: k + 1 for k, s in enumerate(LAYERS)}
+    best = np.asarray(nib.load(tiny_job.fit_convnet / "best_space.nii.gz").dataobj)[ijk]
+    np.testing.assert_array_equal(best, [codes.get(s, 0) for s in t["best_space"]])
 
 
 def test_fit_columns_are_consistent(tiny_job):
@@ -119,6 +148,21 @@ def test_fit_is_deterministic(tiny_job, tmp_path):
     assert main(["fit", "--study", str(tiny_job.study), "--features", str(tiny_job.gabor),
                  "--features", str(tiny_job.categories), "--out", str(out)]) == 0
     assert (out / "voxels.tsv").read_bytes() == (tiny_job.fit_baseline / "voxels.tsv").read_bytes()
+
+
+def test_a_fit_leaves_no_process_wide_state(tiny_job, tmp_path):
+    """numpy's global RNG and torch's thread count are the caller's after a fit (two fits may share a process)."""
+    import torch
+
+    from encoding.jobs.pipeline import fit_study
+
+    np.random.seed(1234)
+    state = np.random.get_state()
+    threads = torch.get_num_threads()
+    fit_study(tiny_job.study, [tiny_job.gabor], tmp_path / "F", verbose=False)
+    after = np.random.get_state()
+    assert after[0] == state[0] and np.array_equal(after[1], state[1]) and after[2:] == state[2:]
+    assert torch.get_num_threads() == threads
 
 
 def test_convnet_beats_baseline_where_the_generator_says(tiny_job):

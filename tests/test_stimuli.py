@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from synthetic_fmri.photos import Photo, _pyramid, load_library
-from synthetic_fmri.stimuli import (
+from features.photos import Photo, _pyramid, load_library
+from features.stimuli import (
     CATEGORY_NAMES,
     TUNING_SEED_OFFSET,
     StimulusSet,

@@ -13,11 +13,12 @@ import distributed  # the test extra has it: missing, this module fails rather t
 import numpy as np
 import pytest
 
-from encoding.cli import main
+from encoding.jobs.cli import main
 from encoding.errors import InputError
-from encoding.pipeline import fit_study
+from encoding.jobs.pipeline import fit_study
 from encoding.study import load_study, save_study
-from encoding.sweep import load_plan, plan_units, run_sweep, unit_fingerprint
+from encoding.jobs.plan import load_plan, plan_units, unit_fingerprint
+from encoding.jobs.sweep import run_sweep
 from encoding.tsv import read_tsv
 
 PLAN = """

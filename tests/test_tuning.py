@@ -15,7 +15,9 @@ from sklearn.preprocessing import StandardScaler
 
 from encoding.errors import InputError
 from encoding.study import Categories, Study, save_study
-from encoding.tuning import Extremes, NpyCollection, run_tuning, update_extremes
+from encoding.extremes import Extremes, update_extremes
+from encoding.jobs.tuning import run_tuning
+from features.collections import NpyCollection
 
 SIZE = 32
 # A tiny ConvNet space: squeezenet's first ReLU at a 32-pixel input (64 x 15 x 15 features).
@@ -42,9 +44,9 @@ def fitted(tmp_path_factory):
     """A small study (embedded stimuli) with a water voxel, a face voxel, a ConvNet voxel and a noise voxel, fitted."""
     from features.convnet import load_convnet
     from features.extract import ConvNetSource, extract_images, extract_study
-    from synthetic_fmri.stimuli import generate_stimuli
+    from features.stimuli import generate_stimuli
 
-    from encoding.pipeline import fit_study
+    from encoding.jobs.pipeline import fit_study
 
     root = tmp_path_factory.mktemp("tuning")
     n_train, n_test = 160, 40
@@ -191,7 +193,7 @@ _PEAK_SCRIPT = """
 import ctypes, json, sys
 from pathlib import Path
 import torch
-from encoding.tuning import run_tuning
+from encoding.jobs.tuning import run_tuning
 
 def kb(key):
     with open("/proc/self/status") as f:

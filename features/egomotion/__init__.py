@@ -13,6 +13,7 @@ Siamese networks learn from pairs of images with a known relative motion:
   (Tables 2.2 and 2.4 analogues) measure what the features are worth;
   :mod:`.table` lays out the tables, :mod:`.filters` draws conv1 (Fig. 2.3);
 * :mod:`.mnist` reads MNIST (IDX, torchvision, or scikit-learn's digits as a
-  labelled fallback), :mod:`.natural` the embedded stimuli (or scikit-image's photos);
-* :mod:`.cli` is ``p2v egomotion``; :mod:`.run` and :mod:`.run_natural` do its work.
+  labelled fallback), :mod:`.natural` the embedded stimuli (:mod:`features.stimuli`, or scikit-image's photos);
+* ``p2v egomotion`` (the command and the runs that write its folders) is in
+  :mod:`encoding.jobs.egomotion`, the application layer above this library.
 """

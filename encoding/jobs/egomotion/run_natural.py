@@ -15,26 +15,22 @@ import torch
 from encoding.atomic import atomic_directory, resumable_directory
 from encoding.errors import InputError
 
-from .budgets import get_budget, run_precision
-from .files import load_state, say, write_csv, write_json
+from features.egomotion.budgets import get_budget, run_precision
+from features.egomotion.files import load_state, say, write_csv, write_json
 
 
 def _split_natural(budget, seed: int):
-    """Training images and disjoint held-out images (another stimulus collection, or held-out photos)."""
-    from .natural import load_natural_images
+    """Training images and disjoint held-out images (another stimulus collection)."""
+    from features.egomotion.natural import load_natural_images
 
     train = load_natural_images(budget.natural_images, budget.image_size, seed)
-    if train.source == "embedded-stimuli":
-        heldout = load_natural_images(max(64, budget.natural_images // 5), budget.image_size, seed + 1)
-    else:  # the fallback has a dozen photos: keep the last three for held-out pairs
-        heldout = type(train)(train.images[-3:], None, (), train.source, train.note + "; last 3 photos held out")
-        train = type(train)(train.images[:-3], None, (), train.source, train.note)
+    heldout = load_natural_images(max(64, budget.natural_images // 5), budget.image_size, seed + 1)
     return train, heldout
 
 
 def pretrain_natural_command(a) -> None:
-    from .camera import CameraRanges
-    from .train import Checkpoints, pretrain_natural
+    from features.egomotion.camera import CameraRanges
+    from features.egomotion.train import Checkpoints, pretrain_natural
 
     if a.method != "egomotion":
         raise InputError("natural images support --method egomotion only (slowness baselines are for digits)")
@@ -72,9 +68,9 @@ def pretrain_natural_command(a) -> None:
 def _write_natural_pretraining(a, work, result, budget, train, heldout, ranges, precision) -> None:
     from features.caffenet import CaffeNet
 
-    from .evaluate_natural import transformation_accuracy
-    from .table import format_transformation_table
-    from .train import seeded
+    from features.egomotion.evaluate_natural import transformation_accuracy
+    from features.egomotion.table import format_transformation_table
+    from features.egomotion.train import seeded
 
     accuracy = transformation_accuracy(result.net, heldout.images, budget.crop_size, a.heldout_pairs, a.seed + 7,
                                        ranges, device=a.device, precision=precision)
@@ -113,11 +109,11 @@ def _write_natural_pretraining(a, work, result, budget, train, heldout, ranges, 
 def finetune_natural_command(a, found) -> None:
     from features.caffenet import CaffeNet
 
-    from .networks import natural_trunk
+    from features.egomotion.networks import natural_trunk
 
-    from .evaluate_natural import layer_features, linear_probes
-    from .natural import load_natural_images, photo_crops
-    from .train import seeded
+    from features.egomotion.evaluate_natural import layer_features, linear_probes
+    from features.egomotion.natural import load_natural_images
+    from features.egomotion.train import seeded
 
     folder, info = found[0]
     cfg = info["config"]
@@ -125,8 +121,6 @@ def finetune_natural_command(a, found) -> None:
     say(f"precision: {precision.describe()}")
     size = int(info["budget"]["image_size"])
     images = load_natural_images(a.n_images or 600, size, a.seed + 2)
-    if images.source != "embedded-stimuli":
-        images = photo_crops(images, per_photo=max(2, (a.n_images or 600) // len(images.images)), size=size, seed=a.seed + 2)
     say(f"data: {images.note}")
     trained = CaffeNet()
     trained.load_state_dict(load_state(folder / "caffenet.pt"))

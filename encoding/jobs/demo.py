@@ -17,13 +17,13 @@ def run_demo(out: str | Path = "demo_out", preset: str = "small", seed: int = 0,
     import shutil
 
     from features.extract import extract_study
-    from synthetic_fmri.presets import simulate_preset
+    from encoding.jobs.simulate import simulate_preset
 
-    from .errors import InputError
-    from .figures import write_figures
-    from .pipeline import fit_study
-    from .report import write_report
-    from .tuning import run_tuning
+    from encoding.errors import InputError
+    from encoding.figures import write_figures
+    from encoding.jobs.pipeline import fit_study
+    from encoding.report import write_report
+    from encoding.jobs.tuning import run_tuning
 
     out = Path(out)
     if out.exists():

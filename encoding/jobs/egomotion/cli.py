@@ -23,7 +23,7 @@ from pathlib import Path
 
 from encoding.errors import InputError
 
-from .budgets import BUDGETS, PROTOCOLS
+from features.egomotion.budgets import BUDGETS, PROTOCOLS
 
 PROG = "p2v egomotion"
 
@@ -121,28 +121,28 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _cmd_pretrain(a) -> int:
-    from .run import run_pretrain
+    from encoding.jobs.egomotion.run import run_pretrain
 
     run_pretrain(a)
     return 0
 
 
 def _cmd_finetune(a) -> int:
-    from .run import run_finetune
+    from encoding.jobs.egomotion.run import run_finetune
 
     run_finetune(a)
     return 0
 
 
 def _cmd_table(a) -> int:
-    from .run import run_table
+    from encoding.jobs.egomotion.run import run_table
 
     run_table(a.finetune, a.out, force=a.force)
     return 0
 
 
 def _cmd_filters(a) -> int:
-    from .run import run_filters
+    from encoding.jobs.egomotion.run import run_filters
 
     run_filters(a.weights, a.out, force=a.force)
     return 0

@@ -32,13 +32,13 @@ def _add_common(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_simulate(a):
-    from synthetic_fmri.presets import simulate_preset
+    from encoding.jobs.simulate import simulate_preset
 
     simulate_preset(preset=a.preset, seed=a.seed, out=a.out, weights=a.weights, device=a.device, force=a.force)
 
 
 def cmd_import(a):
-    from encoding.nifti import import_study
+    from encoding.importing import import_study
 
     import_study(
         betas_train=a.betas_train,
@@ -49,6 +49,8 @@ def cmd_import(a):
         stimuli_test=a.stimuli_test,
         roi_masks=a.roi,
         out=a.out,
+        overlap=a.overlap,
+        categories=a.categories,
         name=a.name,
         subject=a.subject,
         force=a.force,
@@ -71,11 +73,12 @@ def cmd_extract(a):
         seed=a.seed,
         force=a.force,
         compute_dtype=a.compute_dtype,
+        aspect=a.resize,
     )
 
 
 def cmd_fit(a):
-    from encoding.pipeline import fit_study
+    from encoding.jobs.pipeline import fit_study
 
     fit_study(
         study=a.study,
@@ -97,7 +100,7 @@ def cmd_fit(a):
 
 
 def cmd_sweep(a):
-    from encoding.sweep import run_sweep
+    from encoding.jobs.sweep import run_sweep
 
     result = run_sweep(plan=a.plan, scheduler=a.scheduler, workers=a.workers, force=a.force)
     return 1 if result.failed else 0
@@ -116,7 +119,7 @@ def cmd_figures(a):
 
 
 def cmd_tuning(a):
-    from encoding.tuning import run_tuning
+    from encoding.jobs.tuning import run_tuning
 
     run_tuning(
         fit=a.fit,
@@ -133,7 +136,7 @@ def cmd_tuning(a):
 
 
 def cmd_demo(a):
-    from encoding.demo import run_demo
+    from encoding.jobs.demo import run_demo
 
     run_demo(out=a.out, preset=a.preset, seed=a.seed, weights=a.weights, device=a.device, force=a.force)
 
@@ -148,7 +151,7 @@ def cmd_info(a):
 
 
 def cmd_egomotion(a):
-    from features.egomotion.cli import main as egomotion_main
+    from encoding.jobs.egomotion.cli import main as egomotion_main
 
     rest = a.rest[1:] if a.rest[:1] == ["--"] else a.rest
     return egomotion_main(rest)
@@ -179,6 +182,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stimuli-train", required=True, type=Path, help=".npy uint8 (N,H,W,3) or a folder of images")
     p.add_argument("--stimuli-test", required=True, type=Path)
     p.add_argument("--roi", required=True, nargs="+", metavar="NAME=MASK.nii.gz")
+    p.add_argument("--overlap", default="error", choices=["error", "first", "drop"],
+                   help="a voxel in several ROI masks: refuse (default), give it to the ROI listed first, or drop it")
+    p.add_argument("--categories", type=Path, default=None, metavar="TSV",
+                   help="category labels of the images: columns split (train/test), index, one 0/1 column per "
+                        "category (the study's categories.tsv format), for the category baseline")
     p.add_argument("--name", default=None)
     p.add_argument("--subject", default="")
     p.add_argument("--out", required=True, type=Path)
@@ -198,6 +206,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--compute-dtype", default=None, choices=["float32", "bfloat16", "float16"],
                    help="force the fast path's compute dtype, native or not (implies --fast)")
     p.add_argument("--dtype", default="float32", choices=["float32", "float16"], help="dtype of the stored features")
+    p.add_argument("--resize", default="stretch", choices=["stretch", "pad"],
+                   help="ConvNets: a non-square image is stretched to the square input (default) or padded to a "
+                        "square with the ImageNet mean colour first (aspect ratio kept)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, type=Path)
     _add_common(p)
@@ -237,7 +248,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(p)
     p.set_defaults(func=cmd_report)
 
-    p = sub.add_parser("figures", help="flatmaps of accuracy and best layer (PNG, SVG, NIfTI)")
+    p = sub.add_parser("figures", help="flatmaps of accuracy and best layer (PNG, SVG, NIfTI); brain views for MNI152 studies (nilearn)")
     p.add_argument("--fit", required=True, type=Path)
     p.add_argument("--study", type=Path, default=None, help="default: the study recorded in fit.json")
     p.add_argument("--out", required=True, type=Path)

@@ -1,13 +1,13 @@
 """Embedded natural-image stimuli with honest category labels.
 
 Every stimulus is a composite of photos that ship with installed packages
-(:mod:`synthetic_fmri.photos`): a background (a crop of a scene or texture
+(:mod:`features.photos`): a background (a crop of a scene or texture
 photo, at a random position and scale, maybe mirrored, colour-jittered) with
 0-3 pasted cut-outs (faces, heads, a body, animals, vehicles, food, text,
 objects). Its labels over :data:`CATEGORY_NAMES` (the "19-Cat" baseline) say
 what is *visible*: a category counts when the annotated region that carries it
 is still in the frame and not hidden behind a later cut-out (see
-:class:`synthetic_fmri.photos.Region`).
+:class:`features.photos.Region`).
 
 Image ``i`` of a collection depends only on ``(seed, start + i)``, so
 ``generate_stimuli(10, start=5)`` equals ``generate_stimuli(15)[5:]`` and a

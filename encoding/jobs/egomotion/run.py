@@ -28,8 +28,8 @@ import torch
 from encoding.atomic import atomic_directory, atomic_file, resumable_directory
 from encoding.errors import InputError
 
-from .budgets import get_budget, get_protocol, run_precision
-from .files import load_state, read_csv, read_json, say, write_csv, write_json
+from features.egomotion.budgets import get_budget, get_protocol, run_precision
+from features.egomotion.files import load_state, read_csv, read_json, say, write_csv, write_json
 
 DIGIT_METHODS_ALL = (("egomotion", None), ("sfa", 10.0), ("sfa", 100.0))
 
@@ -41,14 +41,14 @@ def run_pretrain(a) -> None:
     if a.data == "digits":
         _pretrain_digits(a)
     else:
-        from .run_natural import pretrain_natural_command
+        from encoding.jobs.egomotion.run_natural import pretrain_natural_command
 
         pretrain_natural_command(a)
 
 
 def _pretrain_digits(a) -> None:
-    from .mnist import load_digit_data
-    from .train import SCHEDULES, Checkpoints, method_name, pretrain_digits
+    from features.egomotion.mnist import load_digit_data
+    from features.egomotion.train import SCHEDULES, Checkpoints, method_name, pretrain_digits
 
     protocol = get_protocol(a.protocol)
     budget = get_budget(a.budget, protocol, iterations=a.iterations, batch_size=a.batch_size, lr=a.lr)
@@ -121,18 +121,18 @@ def run_finetune(a) -> None:
     if kinds == {"digits"}:
         _finetune_digits(a, found)
     else:
-        from .run_natural import finetune_natural_command
+        from encoding.jobs.egomotion.run_natural import finetune_natural_command
 
         finetune_natural_command(a, found)
 
 
 def _finetune_digits(a, found) -> None:
-    from features.convnet import file_sha256
+    from features.weights import file_sha256
 
-    from .evaluate import FinetuneRun, Training, finetune_digits
-    from .mnist import allowed_budgets, load_digit_data
-    from .networks import digit_bcnn
-    from .table import METHOD_ORDER
+    from features.egomotion.evaluate import FinetuneRun, Training, finetune_digits
+    from features.egomotion.mnist import allowed_budgets, load_digit_data
+    from features.egomotion.networks import digit_bcnn
+    from features.egomotion.table import METHOD_ORDER
 
     protocol = get_protocol(a.protocol)
     budget = get_budget(a.budget, protocol, finetune_iterations=a.iterations, finetune_batch=a.batch_size,
@@ -214,7 +214,7 @@ def _finetune_digits(a, found) -> None:
 
 
 def run_table(finetune: Path, out: Path, force: bool = False) -> None:
-    from .table import (SEED_DIGIT_ERRORS, aggregate, format_digit_table, format_probe_table,
+    from features.egomotion.table import (SEED_DIGIT_ERRORS, aggregate, format_digit_table, format_probe_table,
                         format_transformation_table, write_table_csv)
 
     info = read_json(finetune / "finetune.json")
@@ -257,7 +257,7 @@ def run_table(finetune: Path, out: Path, force: bool = False) -> None:
 
 
 def run_filters(weights: Path, out: Path, force: bool = False) -> None:
-    from .filters import save_filter_figure
+    from features.egomotion.filters import save_filter_figure
 
     if weights.is_dir():
         for name in ("caffenet.pt", "bcnn.pt", "egomotion/caffenet.pt", "egomotion/bcnn.pt"):

@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
+from encoding.errors import InputError
 from encoding.study import Categories, save_study
-
-from .generator import PRESETS, SourceSpace, simulate_study
-from .stimuli import study_stimuli
+from features.stimuli import study_stimuli
+from synthetic_fmri.generator import PRESETS, SourceSpace, simulate_study
 
 
 def network_sources(images: np.ndarray, workdir: Path, weights: str = "random", seed: int = 0,
@@ -47,8 +47,6 @@ def simulate_preset(preset: str = "small", seed: int = 0, out: str | Path = "stu
                     device: str = "cpu", force: bool = False) -> Path:
     """Simulate the preset's study on the embedded stimuli and write it to ``out``."""
     from features.gabor import GaborPyramid
-
-    from encoding.errors import InputError
 
     out = Path(out)
     if out.exists() and not force:

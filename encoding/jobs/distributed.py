@@ -30,6 +30,8 @@ Devices: every task runs on ``device`` of the worker it lands on. With GPUs,
 start one worker process per GPU, each seeing its own (``CUDA_VISIBLE_DEVICES``),
 and pass ``device="cuda"``; ``resources={"GPU": 1}`` keeps the tasks to workers
 started with ``--resources GPU=1`` on a mixed cluster (docs/scale_out.md).
+
+Over 400 lines: one Dask graph, its units of work and the driver that submits them.
 """
 from __future__ import annotations
 
@@ -43,7 +45,7 @@ from typing import Iterator, Mapping
 
 import numpy as np
 
-from .errors import InputError
+from encoding.errors import InputError
 
 #: Fewest voxels in a batch: below this a task's scheduling overhead (~ms) outweighs its work.
 MIN_VOXEL_BATCH = 64
@@ -177,10 +179,13 @@ def _responses(study: str, split: str, voxels: np.ndarray) -> np.ndarray:
 
 
 def _column_means(Y: np.ndarray) -> np.ndarray:
-    # float64 column means, as RidgeCV takes them (per column, so batching does not change them)
-    if not np.isfinite(Y).all():
-        raise InputError("responses have non-finite values (the pipeline excludes such voxels before fitting)")
-    return np.asarray(Y, dtype=np.float64).mean(0)
+    """The ridge's target means (:func:`encoding.ridge.column_means`), its error as the pipeline's."""
+    from encoding.ridge import column_means
+
+    try:
+        return column_means(Y)
+    except ValueError:
+        raise InputError("responses have non-finite values (the pipeline excludes such voxels before fitting)") from None
 
 
 def build_space(unit: SpaceUnit) -> SpaceBases:
@@ -193,7 +198,7 @@ def build_space(unit: SpaceUnit) -> SpaceBases:
 
     from features.store import open_store
 
-    from .ridge import compute_dtype, cross_kernel, fitted_bases, kfold_splits, zscore_features
+    from encoding.ridge import compute_dtype, fitted_bases, kfold_splits, new_data_factor
 
     start = time.perf_counter()
     X = open_store(unit.store).load(unit.space)
@@ -201,21 +206,18 @@ def build_space(unit: SpaceUnit) -> SpaceBases:
     n, p = X_train.shape
     common = dict(device=torch.device(unit.device), dtype=compute_dtype(X.dtype))
     fb = fitted_bases(X_train, kfold_splits(n, unit.cv), unit.solver, unit.chunk_size, progress=False, **common)
-    bound = float(np.sqrt(n))  # test z-scores are clipped where RidgeCV clips them (its z_bound_)
-    if fb.solver == "dual":
-        test_left = cross_kernel(X_test, X_train, fb.mean, fb.scale, unit.chunk_size, progress=False, bound=bound,
-                                 **common)
-    else:
-        test_left = zscore_features(X_test, unit.chunk_size, fb.mean, fb.scale, bound=bound, **common).features
-    if not torch.isfinite(test_left).all():
-        raise InputError(f"test-image features of space {unit.space!r} have non-finite values", unit.store)
+    try:  # test z-scores are clipped where RidgeCV clips them (its z_bound_)
+        test_left = new_data_factor(X_test, fb.solver, X_train, fb.mean, fb.scale, float(np.sqrt(n)), unit.chunk_size,
+                                    **common)
+    except ValueError:
+        raise InputError(f"test-image features of space {unit.space!r} have non-finite values", unit.store) from None
     return SpaceBases(unit.space, fb.solver, int(p), common["dtype"], unit.device, fb.folds, fb.full, fb.offset,
                       test_left, time.perf_counter() - start)
 
 
 def cv_batch(bases: SpaceBases, batch: VoxelBatch, alphas: np.ndarray) -> BatchScores:
     """Fold-mean CV r (A, V_batch) of one voxel batch (:func:`encoding.ridge.cv_scores`)."""
-    from .ridge import cv_scores
+    from encoding.ridge import cv_scores
 
     start = time.perf_counter()
     Y = _responses(batch.study, "train", batch.voxels)
@@ -233,10 +235,8 @@ def score_sums(*batches: BatchScores) -> np.ndarray:
 def refit_batch(bases: SpaceBases, batch: VoxelBatch, scores: BatchScores, alphas: np.ndarray,
                 shared_index: int | None) -> BatchFit:
     """Refit a batch at its alpha (``shared_index``, or each voxel's best when None); score it on test."""
-    import torch
-
-    from .ridge import refit, select_alphas
-    from .stats import pearson_r
+    from encoding.ridge import intercept, predict_batched, refit, select_alphas
+    from encoding.stats import pearson_r
 
     start = time.perf_counter()
     V = scores.mean_scores.shape[1]
@@ -248,10 +248,8 @@ def refit_batch(bases: SpaceBases, batch: VoxelBatch, scores: BatchScores, alpha
     y_mean = _column_means(Y)
     weights = refit(bases.full, Y, alphas, index, shared=shared_index is not None, y_mean=y_mean,
                     voxel_batch=len(batch.voxels), n_targets=batch.n_voxels, device=bases.device, dtype=bases.dtype)
-    intercept = y_mean - bases.offset.cpu().double().numpy() @ weights
-    W = torch.from_numpy(weights).to(device=bases.device, dtype=bases.dtype)
-    pred = (bases.test_left @ W).cpu().numpy()
-    pred = pred + intercept.astype(pred.dtype)
+    pred = predict_batched(bases.test_left, weights, len(batch.voxels), device=bases.device, dtype=bases.dtype)
+    pred = pred + intercept(y_mean, bases.offset, weights).astype(pred.dtype)
     test_r = pearson_r(pred, _responses(batch.study, "test", batch.voxels))
     return BatchFit(batch.start, index, scores.mean_scores[index, np.arange(V)],
                     np.asarray(test_r, dtype=np.float64), time.perf_counter() - start)
@@ -311,7 +309,7 @@ def fit_spaces(
     voxels : array of int
         The study's voxels to fit (those passing the stationarity filter).
     alphas, cv, alpha_per_voxel, p_threshold, device
-        As in :func:`encoding.pipeline.fit_study`.
+        As in :func:`encoding.jobs.pipeline.fit_study`.
     voxel_batch : int, optional
         Voxels per unit (default :func:`default_voxel_batch` for the cluster's workers).
     solver, chunk_size
@@ -326,78 +324,104 @@ def fit_spaces(
     ModelFit
         What :func:`encoding.model.fit_candidate_spaces` gives in one process.
     """
-    from tqdm.auto import tqdm
+    from encoding.model import select_best_space
+    from encoding.ridge import default_alphas
 
-    from .model import SpaceFit, select_best_space
-    from .ridge import default_alphas
-
-    distributed = _require_distributed()
     study = str(Path(study).resolve())
     voxels = np.asarray(voxels, dtype=np.int64)
     if voxels.size == 0:
         raise InputError("no voxels to fit")
-    n_train = int(np.load(Path(study) / "responses_train.npy", mmap_mode="r").shape[1])
     n_test = int(np.load(Path(study) / "responses_test.npy", mmap_mode="r").shape[1])
     grid = default_alphas() if alphas is None else np.asarray(alphas, dtype=np.float64)
     size = int(voxel_batch or default_voxel_batch(len(voxels), n_workers(client)))
     batches = [VoxelBatch(study, voxels[s: s + size], s, len(voxels)) for s in range(0, len(voxels), size)]
-    token = uuid.uuid4().hex[:8]
-    extra = {"resources": dict(resources)} if resources else {}
-    held: dict[str, list] = {}  # space -> its futures, released once the space is done
-    kinds: dict[str, tuple[str, str, int]] = {}  # future key -> (kind, space, batch)
+    graph = _Graph(client, resources)
+    for space, store in stores.items():
+        graph.submit_space(SpaceUnit(str(Path(store).resolve()), space, _n_train(study), cv, solver, chunk_size, device),
+                           batches, grid)
+    info, fits = graph.run(batches, grid, alpha_per_voxel, progress)
+    per_space = {space: _space_fit(space, fits[space], info[space], grid, alpha_per_voxel) for space in stores}
+    return select_best_space(per_space, n_test=n_test, p_threshold=p_threshold)
 
-    def submit(kind, space, i, fn, *args, light=False):
-        future = client.submit(fn, *args, key=f"p2v-{kind}-{space}-{i}-{token}", pure=False,
-                               **({} if light else extra))
-        kinds[future.key] = (kind, space, i)
-        held.setdefault(space, []).append(future)
+
+def _n_train(study: str) -> int:
+    return int(np.load(Path(study) / "responses_train.npy", mmap_mode="r").shape[1])
+
+
+class _Graph:
+    """The futures of a fit: per space its bases, CV batches, score sums and summary; refits once the sums are in."""
+
+    def __init__(self, client, resources):
+        self.client = client
+        self.token = uuid.uuid4().hex[:8]
+        self.extra = {"resources": dict(resources)} if resources else {}
+        self.held: dict[str, list] = {}  # space -> its futures, released once the space is done
+        self.kinds: dict[str, tuple[str, str, int]] = {}  # future key -> (kind, space, batch)
+        self.bases, self.scores = {}, {}
+
+    def submit(self, kind, space, i, fn, *args, light=False):
+        future = self.client.submit(fn, *args, key=f"p2v-{kind}-{space}-{i}-{self.token}", pure=False,
+                                    **({} if light else self.extra))
+        self.kinds[future.key] = (kind, space, i)
+        self.held.setdefault(space, []).append(future)
         return future
 
-    bases, scores = {}, {}
-    for space, store in stores.items():
-        unit = SpaceUnit(str(Path(store).resolve()), space, n_train, cv, solver, chunk_size, device)
-        bases[space] = submit("bases", space, 0, build_space, unit)
-        scores[space] = [submit("cv", space, i, cv_batch, bases[space], b, grid) for i, b in enumerate(batches)]
+    def submit_space(self, unit: SpaceUnit, batches: list[VoxelBatch], grid: np.ndarray) -> None:
+        space = unit.space
+        self.bases[space] = self.submit("bases", space, 0, build_space, unit)
+        self.scores[space] = [self.submit("cv", space, i, cv_batch, self.bases[space], b, grid)
+                              for i, b in enumerate(batches)]
         # reductions run on the cluster: the client receives A numbers and a summary per space
-        submit("sums", space, 0, score_sums, *scores[space], light=True)
-        submit("info", space, 0, describe_space, bases[space], light=True)
-    info: dict[str, SpaceInfo] = {}
-    fits: dict[str, list[BatchFit]] = {space: [] for space in stores}
-    bar = tqdm(total=len(stores) * (3 + 2 * len(batches)), desc="fit on dask", unit="unit",
-               disable=None if progress is None else not progress, leave=False)
-    queue = distributed.as_completed([f for fs in held.values() for f in fs])
-    try:
-        for future in queue:
-            kind, space, _ = kinds[future.key]
-            result = future.result()  # raises a task's exception here
-            bar.update(1)
-            if kind == "info":
-                info[space] = result
-            elif kind == "sums":
-                shared = None if alpha_per_voxel else int(np.argmax(result))  # argmax of the voxel mean, as RidgeCV
-                for i, b in enumerate(batches):
-                    queue.add(submit("refit", space, i, refit_batch, bases[space], b, scores[space][i], grid, shared))
-            elif kind == "refit":
-                fits[space].append(result)
-                if len(fits[space]) == len(batches):  # done: the workers may drop the space's bases
-                    del held[space], bases[space], scores[space]
-    except BaseException:
-        client.cancel([f for fs in held.values() for f in fs])
-        raise
-    finally:
-        bar.close()
+        self.submit("sums", space, 0, score_sums, *self.scores[space], light=True)
+        self.submit("info", space, 0, describe_space, self.bases[space], light=True)
 
-    per_space = {}
-    for space in stores:
-        parts = sorted(fits[space], key=lambda f: f.start)
-        chosen = grid[np.concatenate([f.alpha_index for f in parts])]
-        per_space[space] = SpaceFit(
-            name=space,
-            alpha=chosen if alpha_per_voxel else float(chosen[0]),
-            cv_r=np.concatenate([f.cv_r for f in parts]),
-            test_r=np.concatenate([f.test_r for f in parts]),
-            n_features=info[space].n_features,
-            solver=info[space].solver,
-            seconds=info[space].seconds + sum(f.seconds for f in parts),
-        )
-    return select_best_space(per_space, n_test=n_test, p_threshold=p_threshold)
+    def run(self, batches, grid, alpha_per_voxel: bool, progress) -> tuple[dict[str, SpaceInfo], dict[str, list[BatchFit]]]:
+        """Gather results as they complete; submit a space's refits when its score sums arrive."""
+        from tqdm.auto import tqdm
+
+        distributed = _require_distributed()
+        spaces = list(self.held)
+        info: dict[str, SpaceInfo] = {}
+        fits: dict[str, list[BatchFit]] = {space: [] for space in spaces}
+        bar = tqdm(total=len(spaces) * (3 + 2 * len(batches)), desc="fit on dask", unit="unit",
+                   disable=None if progress is None else not progress, leave=False)
+        queue = distributed.as_completed([f for fs in self.held.values() for f in fs])
+        try:
+            for future in queue:
+                kind, space, _ = self.kinds[future.key]
+                result = future.result()  # raises a task's exception here
+                bar.update(1)
+                if kind == "info":
+                    info[space] = result
+                elif kind == "sums":
+                    shared = None if alpha_per_voxel else int(np.argmax(result))  # argmax of the voxel mean, as RidgeCV
+                    for i, b in enumerate(batches):
+                        queue.add(self.submit("refit", space, i, refit_batch, self.bases[space], b,
+                                              self.scores[space][i], grid, shared))
+                elif kind == "refit":
+                    fits[space].append(result)
+                    if len(fits[space]) == len(batches):  # done: the workers may drop the space's bases
+                        del self.held[space], self.bases[space], self.scores[space]
+        except BaseException:
+            self.client.cancel([f for fs in self.held.values() for f in fs])
+            raise
+        finally:
+            bar.close()
+        return info, fits
+
+
+def _space_fit(space: str, fits: list[BatchFit], info: SpaceInfo, grid: np.ndarray, alpha_per_voxel: bool):
+    """One space's batches, in voxel order, as the single-process :class:`encoding.model.SpaceFit`."""
+    from encoding.model import SpaceFit
+
+    parts = sorted(fits, key=lambda f: f.start)
+    chosen = grid[np.concatenate([f.alpha_index for f in parts])]
+    return SpaceFit(
+        name=space,
+        alpha=chosen if alpha_per_voxel else float(chosen[0]),
+        cv_r=np.concatenate([f.cv_r for f in parts]),
+        test_r=np.concatenate([f.test_r for f in parts]),
+        n_features=info.n_features,
+        solver=info.solver,
+        seconds=info.seconds + sum(f.seconds for f in parts),
+    )

@@ -18,6 +18,8 @@ study's stimulus size, as the store's images were.
 A killed run resumes: after every chunk the extremes and the next image index
 are written to ``.<out>.tuning/`` beside ``out``; a rerun with the same
 arguments continues from there. The result directory is written atomically.
+
+Over 400 lines: one job, read top to bottom as its steps (refit, rebuild, stream, write).
 """
 from __future__ import annotations
 
@@ -33,185 +35,12 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from .atomic import atomic_directory, atomic_file
-from .errors import InputError
-from .report import FitDirectory, load_fit, study_rois
-
-_IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".gif", ".ppm", ".webp"}
-
-
-# ---------------------------------------------------------------- running extremes (pure)
-
-
-@dataclass
-class Extremes:
-    """The k highest and k lowest predicted responses seen so far, per voxel.
-
-    ``top_*`` are sorted high to low, ``bottom_*`` low to high; ties go to the
-    lower image index; unfilled slots hold index -1 and value -inf / +inf.
-    """
-
-    top_values: np.ndarray  # (V, k) float64
-    top_index: np.ndarray  # (V, k) int64
-    bottom_values: np.ndarray
-    bottom_index: np.ndarray
-
-    @classmethod
-    def empty(cls, n_voxels: int, k: int) -> "Extremes":
-        return cls(
-            np.full((n_voxels, k), -np.inf), np.full((n_voxels, k), -1, np.int64),
-            np.full((n_voxels, k), np.inf), np.full((n_voxels, k), -1, np.int64),
-        )
-
-
-def _keep(values: np.ndarray, index: np.ndarray, k: int, descending: bool) -> tuple[np.ndarray, np.ndarray]:
-    key = -values if descending else values
-    # Unfilled slots (index -1) sort last among equal values: a real image always wins its place.
-    order = np.lexsort((np.where(index < 0, np.iinfo(np.int64).max, index), key), axis=-1)[:, :k]
-    return np.take_along_axis(values, order, -1), np.take_along_axis(index, order, -1)
-
-
-def update_extremes(state: Extremes, predicted: np.ndarray, image_index: np.ndarray) -> Extremes:
-    """Merge a batch of predictions (B, V) for images ``image_index`` (B,) into ``state``."""
-    k = state.top_values.shape[1]
-    values = np.asarray(predicted, dtype=np.float64).T  # (V, B)
-    index = np.broadcast_to(np.asarray(image_index, dtype=np.int64), values.shape)
-    top = _keep(np.concatenate([state.top_values, values], 1), np.concatenate([state.top_index, index], 1), k, True)
-    bottom = _keep(np.concatenate([state.bottom_values, values], 1), np.concatenate([state.bottom_index, index], 1), k, False)
-    return Extremes(top[0], top[1], bottom[0], bottom[1])
-
-
-# ---------------------------------------------------------------- collections
-
-
-def _as_rgb(batch: np.ndarray, where) -> np.ndarray:
-    batch = np.asarray(batch)
-    if batch.dtype != np.uint8:
-        raise InputError(f"dtype is {batch.dtype}, expected uint8 images", where)
-    if batch.ndim == 3:
-        return np.repeat(batch[..., None], 3, axis=3)
-    if batch.ndim == 4 and batch.shape[3] in (1, 3, 4):
-        return np.repeat(batch, 3, axis=3) if batch.shape[3] == 1 else np.ascontiguousarray(batch[..., :3])
-    raise InputError(f"shape {batch.shape} is not (N, H, W, 3) RGB", where)
-
-
-def _resize(images: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    if images.shape[1:3] == size:
-        return images
-    from PIL import Image
-
-    return np.stack([np.asarray(Image.fromarray(im).resize((size[1], size[0]), Image.BILINEAR)) for im in images])
-
-
-class EmbeddedCollection:
-    """The synthetic-stimulus generator: image i depends only on (seed, i); category labels known."""
-
-    kind = "embedded"
-
-    def __init__(self, n: int, size: tuple[int, int], seed: int):
-        from synthetic_fmri.stimuli import CATEGORY_NAMES, TUNING_SEED_OFFSET
-
-        if n < 1:
-            raise InputError(f"--n-images must be at least 1, got {n}")
-        self.n, self.size = int(n), size
-        self.seed = int(seed) + TUNING_SEED_OFFSET
-        self.label_names = tuple(CATEGORY_NAMES)
-
-    def describe(self) -> dict:
-        return {"kind": self.kind, "n": self.n, "generator_seed": self.seed, "size": list(self.size)}
-
-    def batch(self, start: int, stop: int) -> tuple[np.ndarray, np.ndarray]:
-        from synthetic_fmri.stimuli import generate_stimuli
-
-        s = generate_stimuli(stop - start, size=self.size[0], seed=self.seed, start=start)
-        return _resize(s.images, self.size), s.labels
-
-    def images(self, index: Sequence[int]) -> tuple[np.ndarray, np.ndarray]:
-        from synthetic_fmri.stimuli import generate_stimuli
-
-        sets = [generate_stimuli(1, size=self.size[0], seed=self.seed, start=int(i)) for i in index]
-        return np.concatenate([s.images for s in sets]), np.concatenate([s.labels for s in sets])
-
-
-class NpyCollection:
-    """An .npy image array, opened afresh for every batch so no page of it stays mapped."""
-
-    kind = "npy"
-    label_names = None
-
-    def __init__(self, path: Path, size: tuple[int, int]):
-        self.path, self.size = path, size
-        try:
-            array = np.load(path, mmap_mode="r", allow_pickle=False)
-        except Exception as exc:
-            raise InputError(f"cannot be read as a .npy array ({type(exc).__name__}: {exc})", path) from None
-        if array.dtype != np.uint8 or array.ndim not in (3, 4) or (array.ndim == 4 and array.shape[3] not in (1, 3, 4)):
-            raise InputError(f"is {array.dtype} {array.shape}, expected uint8 (N, H, W, 3) images", path)
-        self.n = int(array.shape[0])
-        del array
-
-    def describe(self) -> dict:
-        return {"kind": self.kind, "path": str(self.path.resolve()), "n": self.n, "size": list(self.size)}
-
-    def _rows(self, index) -> np.ndarray:
-        array = np.load(self.path, mmap_mode="r", allow_pickle=False)
-        try:
-            return _resize(_as_rgb(np.array(array[index]), self.path), self.size)
-        finally:
-            del array
-
-    def batch(self, start: int, stop: int):
-        return self._rows(slice(start, stop)), None
-
-    def images(self, index: Sequence[int]):
-        return self._rows(np.asarray(index, dtype=np.int64)), None
-
-
-class FolderCollection:
-    """A folder of image files, sorted by name; each converted to RGB and resized."""
-
-    kind = "folder"
-    label_names = None
-
-    def __init__(self, path: Path, size: tuple[int, int]):
-        self.path, self.size = path, size
-        self.files = sorted(p for p in path.iterdir() if p.suffix.lower() in _IMAGE_SUFFIXES)
-        if not self.files:
-            raise InputError("folder holds no images", path)
-        self.n = len(self.files)
-
-    def describe(self) -> dict:
-        return {"kind": self.kind, "path": str(self.path.resolve()), "n": self.n, "size": list(self.size)}
-
-    def _load(self, files) -> np.ndarray:
-        from PIL import Image
-
-        out = []
-        for file in files:
-            try:
-                with Image.open(file) as im:
-                    out.append(np.asarray(im.convert("RGB").resize((self.size[1], self.size[0]), Image.BILINEAR)))
-            except OSError as exc:
-                raise InputError(f"cannot be read as an image ({exc})", file) from None
-        return np.stack(out)
-
-    def batch(self, start: int, stop: int):
-        return self._load(self.files[start:stop]), None
-
-    def images(self, index: Sequence[int]):
-        return self._load([self.files[int(i)] for i in index]), None
-
-
-def open_collection(collection: str | Path, n_images: int, size: tuple[int, int], seed: int):
-    """``"embedded"``, an ``.npy`` file or a folder of images."""
-    if str(collection) == "embedded":
-        return EmbeddedCollection(n_images, size, seed)
-    path = Path(collection)
-    if path.is_dir():
-        return FolderCollection(path, size)
-    if path.is_file() and path.suffix == ".npy":
-        return NpyCollection(path, size)
-    raise InputError("collection must be 'embedded', an .npy image array or a folder of images", path)
+from encoding.atomic import atomic_directory, atomic_file
+from encoding.errors import InputError
+from encoding.extremes import Extremes, update_extremes
+from encoding.report import FitDirectory, load_fit, study_rois
+from features.collections import open_collection
+from features.rebuild import StreamSource, check_reproduces, rebuild_source
 
 
 # ---------------------------------------------------------------- voxel models
@@ -238,8 +67,8 @@ class VoxelModels:
 
 def refit_voxels(X_train, Y_train, X_test, Y_test, alpha: float, device: str = "cpu") -> dict:
     """Ridge at one fixed ``alpha``; the fields of :class:`VoxelModels` and the refit's test r (v,)."""
-    from .ridge import RidgeCV
-    from .stats import pearson_r
+    from encoding.ridge import RidgeCV
+    from encoding.stats import pearson_r
 
     model = RidgeCV(alphas=[alpha], cv=2, device=device, progress=False).fit(X_train, Y_train)
     test_r = np.atleast_1d(pearson_r(model.predict(X_test), Y_test))
@@ -247,102 +76,6 @@ def refit_voxels(X_train, Y_train, X_test, Y_test, alpha: float, device: str = "
                 coef=model.coef_for(np.arange(Y_train.shape[1])).astype(np.float32),
                 intercept=np.asarray(model.intercept_, dtype=np.float64), refit_test_r=test_r)
 
-
-# ---------------------------------------------------------------- feature sources rebuilt from stores
-
-
-@dataclass
-class StreamSource:
-    """Computes some spaces of one store for batches of collection images."""
-
-    store_path: Path
-    model: str
-    spaces: list[str]
-    n_features: dict[str, int]
-    source: object | None  # features.extract.FeatureSource, None for categories
-    round_float16: bool
-    description: str
-    label_columns: np.ndarray | None = None  # categories: collection label column per feature
-
-    def features(self, images: np.ndarray, labels: np.ndarray | None, device: str) -> dict[str, torch.Tensor]:
-        if self.source is None:
-            if labels is None:
-                raise InputError("the categories space needs category labels: only the embedded collection has them")
-            return {self.spaces[0]: torch.as_tensor(labels[:, self.label_columns].astype(np.float32), device=device)}
-        out = {s: torch.empty((len(images), self.n_features[s]), dtype=torch.float32, device=device) for s in self.spaces}
-        self.source.compute(images, out)
-        if self.round_float16:  # as the store's float16 rows were rounded
-            out = {s: v.half().float() for s, v in out.items()}
-        return out
-
-
-def rebuild_source(store, spaces: list[str], device: str, image_size: int, label_names) -> StreamSource:
-    """The extractor that made ``store``, for ``spaces`` only; InputError when it cannot be rebuilt."""
-    from features.extract import ConvNetSource, make_source
-    from features.store import describe_weights, normalise
-
-    m = store.manifest
-    model = m["model"]
-    n_features = {s: store.n_features(s) for s in spaces}
-    f16 = m.get("dtype") == "float16"
-    if model == "categories":
-        names = list(m.get("preprocessing", {}).get("names", []))
-        if label_names is None:
-            raise InputError("space categories needs category labels, which only the embedded collection has", store.path)
-        missing = [n for n in names if n not in label_names]
-        if missing:
-            raise InputError(f"categories {', '.join(missing)} are not labelled in the embedded collection", store.path)
-        columns = np.array([label_names.index(n) for n in names])
-        return StreamSource(store.path, model, spaces, n_features, None, False, "category labels of the collection", columns)
-    if model == "gabor":
-        source = make_source("gabor", image_size=image_size, device=device)
-        if normalise(source.fingerprint()["preprocessing"]) != normalise(m.get("preprocessing")):
-            raise InputError("its Gabor pyramid differs from the kay2008 preset at this image size; cannot rebuild it", store.path)
-        return StreamSource(store.path, model, spaces, n_features, source, f16, "Gabor pyramid (kay2008)")
-    from features.convnet import load_convnet
-
-    info = m.get("weights") or {}
-    kind = info.get("kind")
-    if kind == "random":
-        weights = "random"
-    elif kind == "imagenet":
-        weights = "imagenet"
-    elif kind == "file":
-        weights = info.get("path")
-    else:
-        raise InputError(f"weights of kind {kind!r} cannot be rebuilt", store.path)
-    nodes = m.get("nodes") or {}
-    input_size = m.get("preprocessing", {}).get("input_size", [None])[0]
-    extractor = load_convnet(model, weights=weights, seed=int(info.get("seed") or 0),
-                             layers=[f"{s}={nodes[s]}" if s in nodes else s for s in spaces],
-                             device=device, input_size=input_size)
-    if info.get("state_dict_sha256") and extractor.weights_info.get("state_dict_sha256") != info["state_dict_sha256"]:
-        raise InputError(f"the rebuilt {model} has other weights than the store's ({describe_weights(info)})", store.path)
-    source = ConvNetSource(extractor, fast=bool(m.get("fast")))
-    source.use_fast = bool((m.get("fast_path") or {}).get("used", False))
-    return StreamSource(store.path, model, spaces, n_features, source, f16,
-                        f"{model} ({describe_weights(info)})"
-                        f"{', fast path ' + extractor.fast_plan.describe() if source.use_fast else ''}")
-
-
-def check_reproduces(stream: StreamSource, store, images: np.ndarray, device: str) -> float:
-    """Recompute the store's first rows; InputError unless they match. Returns the max abs difference."""
-    if stream.source is None:
-        return 0.0
-    fresh = stream.features(images, None, device)
-    worst = 0.0
-    for space in stream.spaces:
-        stored = np.asarray(store.load(space)[: len(images)], dtype=np.float32)
-        new = fresh[space].cpu().numpy()
-        scale = float(np.abs(stored).max()) or 1.0
-        diff = float(np.abs(new - stored).max())
-        worst = max(worst, diff / scale)
-        loose = stream.round_float16 or (stream.source is not None and getattr(stream.source, "use_fast", False))
-        ok = np.corrcoef(new.ravel(), stored.ravel())[0, 1] >= 0.999 if loose else diff <= 1e-4 * scale + 1e-6
-        if not ok:
-            raise InputError(f"the {stream.description} rebuilt from its manifest does not reproduce {space} "
-                             f"(max |difference| {diff:.3g} of max |value| {scale:.3g})", store.path)
-    return worst
 
 
 # ---------------------------------------------------------------- the run
@@ -526,12 +259,44 @@ def run_tuning(
     chunk_size : int
         Images between checkpoints.
     """
-    from features.store import open_store
-
-    from .study import load_study
-
     t0 = time.perf_counter()
     out = Path(out)
+    fit_dir, study = check_tuning_inputs(fit, out, k, batch_size, chunk_size, force)
+    chosen = choose_voxels(fit_dir, voxels, study_rois(fit_dir) or study.rois)
+    size = tuple(int(s) for s in study.stimuli_train.shape[1:3])
+    coll = open_collection(collection, n_images, size, seed)
+    notes: list[str] = []
+    store_of = {space: Path(entry["path"]) for entry in fit_dir.meta.get("stores", []) for space in entry.get("spaces", [])}
+
+    groups = fit_voxel_models(fit_dir, study, chosen, store_of, device)
+    refit_r = refit_agreement(groups, fit_dir.test_r[chosen], notes)
+    streams = rebuild_streams(groups, store_of, study, coll, device, notes)
+    config = {"fit": str(fit_dir.path.resolve()), "collection": coll.describe(), "voxels": chosen.tolist(), "k": int(k),
+              "batch_size": int(batch_size), "models_sha256": _models_sha256(groups)}
+    ckpt = _checkpoint_dir(out)
+    state, next_image = resume_or_start(ckpt, config, len(chosen), k, coll.n)
+
+    t_stream = time.perf_counter()
+    state = stream_extremes(coll, streams, groups, state, next_image, batch_size, chunk_size,
+                            lambda st, stop: _save_checkpoint(ckpt, config, st, stop), device)
+    seconds_stream = time.perf_counter() - t_stream
+    _save_checkpoint(ckpt, config, state, coll.n)
+
+    result = TuningResult(
+        out=out, voxels=chosen, roi=[str(r) for r in fit_dir.roi[chosen]],
+        best_space=[str(s) for s in fit_dir.best_space[chosen]], test_r=fit_dir.test_r[chosen], refit_test_r=refit_r,
+        top_index=state.top_index, top_predicted=state.top_values, bottom_index=state.bottom_index,
+        bottom_predicted=state.bottom_values, n_images=coll.n, notes=notes,
+    )
+    _write_outputs(result, coll, config, streams, seconds_stream, coll.n - next_image, t0, force)
+    shutil.rmtree(ckpt, ignore_errors=True)
+    return result
+
+
+def check_tuning_inputs(fit, out: Path, k: int, batch_size: int, chunk_size: int, force: bool):
+    """The fit directory and its study, checked before any model is refitted."""
+    from encoding.study import load_study
+
     if out.exists() and not force:
         raise InputError("already exists; pass --force to overwrite", out)
     if k < 1 or batch_size < 1 or chunk_size < 1:
@@ -542,72 +307,64 @@ def run_tuning(
     study = load_study(fit_dir.meta["study"])
     if study.n_voxels != fit_dir.n_voxels:
         raise InputError(f"has {fit_dir.n_voxels} voxels, its study has {study.n_voxels}", fit_dir.path / "voxels.tsv")
-    chosen = choose_voxels(fit_dir, voxels, study_rois(fit_dir) or study.rois)
-    best = fit_dir.best_space[chosen]
-    size = tuple(int(s) for s in study.stimuli_train.shape[1:3])
-    coll = open_collection(collection, n_images, size, seed)
-    notes: list[str] = []
+    return fit_dir, study
 
-    store_of = {space: Path(entry["path"]) for entry in fit_dir.meta.get("stores", []) for space in entry.get("spaces", [])}
-    groups = fit_voxel_models(fit_dir, study, chosen, store_of, device)
-    refit_r = np.empty(len(chosen))
+
+def refit_agreement(groups: list[VoxelModels], fit_test_r: np.ndarray, notes: list[str]) -> np.ndarray:
+    """The refitted models' test r (chosen voxels' order); a note where it strays from the fit's."""
+    refit_r = np.empty(len(fit_test_r))
     for g in groups:
         refit_r[g.columns] = g.refit_test_r
-    mismatch = np.abs(refit_r - fit_dir.test_r[chosen])
+    mismatch = np.abs(refit_r - fit_test_r)
     if (mismatch > 1e-3).any():
         notes.append(f"refitted models differ from the fit's test r by up to {mismatch.max():.3g}")
         print(f"WARNING: {notes[-1]}")
+    return refit_r
 
-    streams: list[StreamSource] = []
+
+def rebuild_streams(groups: list[VoxelModels], store_of: dict[str, Path], study, coll, device: str,
+                    notes: list[str]) -> list[StreamSource]:
+    """The extractor of every store the models read, rebuilt and checked against the store's first rows."""
+    from features.store import open_store
+
+    size = int(study.stimuli_train.shape[1])
+    streams = []
     for path in dict.fromkeys(store_of[g.space] for g in groups):
         store = open_store(path)
         spaces = [s for s in store.spaces if s in {g.space for g in groups}]
-        stream = rebuild_source(store, spaces, device, size[0], coll.label_names)
+        stream = rebuild_source(store, spaces, device, size, coll.label_names)
         check_reproduces(stream, store, np.asarray(study.stimuli_train[:4]), device)
         streams.append(stream)
         if "random" in stream.description:
             notes.append(f"{', '.join(spaces)}: {stream.description} - an untrained network, not ImageNet features")
             print(f"note: {notes[-1]}")
+    return streams
 
+
+def _models_sha256(groups: list[VoxelModels]) -> str:
     digest = hashlib.sha256()
     for g in groups:
         digest.update(g.coef.tobytes())
         digest.update(g.intercept.tobytes())
-    config = {"fit": str(fit_dir.path.resolve()), "collection": coll.describe(), "voxels": chosen.tolist(), "k": int(k),
-              "batch_size": int(batch_size), "models_sha256": digest.hexdigest()}
-    ckpt = _checkpoint_dir(out)
+    return digest.hexdigest()
+
+
+def resume_or_start(ckpt: Path, config: dict, n_voxels: int, k: int, n_images: int) -> tuple[Extremes, int]:
+    """The checkpoint's extremes and next image when it was made with ``config``; else empty extremes at image 0."""
     resumed = _load_checkpoint(ckpt, config) if ckpt.is_dir() else None
     if resumed is not None:
-        state, next_image = resumed
-        print(f"resuming the interrupted tuning run at image {next_image} of {coll.n} ({ckpt})")
-    else:
-        if ckpt.is_dir():
-            print(f"discarding the checkpoint in {ckpt}: it was made with other arguments")
-            shutil.rmtree(ckpt)
-        state, next_image = Extremes.empty(len(chosen), k), 0
-
-    t_stream = time.perf_counter()
-    state = stream_extremes(coll, streams, groups, state, next_image, batch_size, chunk_size,
-                            lambda st, stop: _save_checkpoint(ckpt, config, st, stop), device)
-    seconds_stream = time.perf_counter() - t_stream
-    streamed = coll.n - next_image
-    _save_checkpoint(ckpt, config, state, coll.n)
-
-    result = TuningResult(
-        out=out, voxels=chosen, roi=[str(r) for r in fit_dir.roi[chosen]], best_space=[str(s) for s in best],
-        test_r=fit_dir.test_r[chosen], refit_test_r=refit_r, top_index=state.top_index,
-        top_predicted=state.top_values, bottom_index=state.bottom_index, bottom_predicted=state.bottom_values,
-        n_images=coll.n, notes=notes,
-    )
-    _write_outputs(result, coll, config, streams, seconds_stream, streamed, t0, force)
-    shutil.rmtree(ckpt, ignore_errors=True)
-    return result
+        print(f"resuming the interrupted tuning run at image {resumed[1]} of {n_images} ({ckpt})")
+        return resumed
+    if ckpt.is_dir():
+        print(f"discarding the checkpoint in {ckpt}: it was made with other arguments")
+        shutil.rmtree(ckpt)
+    return Extremes.empty(n_voxels, k), 0
 
 
 def _write_outputs(result: TuningResult, coll, config: dict, streams, seconds_stream: float, streamed: int, t0: float,
                    force: bool) -> None:
-    from .figures import plot_montage
-    from .tsv import write_tsv
+    from encoding.figures import plot_montage
+    from encoding.tsv import write_tsv
 
     k = result.top_index.shape[1]
     index = np.concatenate([result.top_index, result.bottom_index], axis=1)  # (V, 2k)

@@ -8,13 +8,15 @@ flower) and matplotlib's sample data (grace_hopper.jpg, logo2.png,
 Minduka_Present_Blue_Pack.png).
 
 Every photo carries hand-annotated :class:`Region` boxes, drawn by looking at
-the images, saying what is visible where; :mod:`synthetic_fmri.stimuli` turns
+the images, saying what is visible where; :mod:`features.stimuli` turns
 the boxes that remain visible after cropping and occlusion into labels. A
 *thing* (a face, a vehicle) counts when enough of it is visible; *stuff* (sky,
 grass, a texture) and a *scene* (indoor, outdoor) count when they fill enough
 of the frame. Cut-out masks come from the photos themselves where they can
 (alpha channels, thresholds, the stereo disparity of the motorcycle) and from
 ellipses fitted by eye otherwise (heads, the cup and saucer).
+
+Over 400 lines: one library of photos, each with its own hand-made mask; splitting it would split the list.
 """
 from __future__ import annotations
 

@@ -1,0 +1,356 @@
+"""``p2v fit``: a study and feature stores in, the fit directory out.
+
+The seed's protocol, step by step:
+
+1. *Usable voxels* — voxels with NaN/Inf or constant responses are excluded
+   (counted in a warning, marked in ``voxels.tsv``), so they never touch the fit.
+2. *Stationarity filter* — SNR and p_SNR from the repeated training
+   presentations; only voxels with p_SNR < 0.001 are fitted.
+3. *Per-space ridge* — for each candidate space, ridge on the repeat-averaged
+   training responses, alpha by 5-fold CV (one per space, or per voxel).
+4. *Optimal space* — each voxel's best space by CV accuracy.
+5. *Accuracy* — Pearson r with the repeat-averaged test responses, its
+   p-value, significance at p < 0.001 and explained variance r^2.
+
+Fit directory (contract): ``voxels.tsv``, ``fit.json`` and, when the study has a
+mask, one ``<measure>.nii.gz`` per per-voxel measure of ``voxels.tsv``
+(:data:`VOLUME_COLUMNS`: ``test_r``, ``cv_r``, ``p_value``, ``significant``, ...)
+and ``best_space.nii.gz`` with ``best_space.json`` naming its codes.
+"""
+from __future__ import annotations
+
+import json
+import time
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from encoding.atomic import atomic_directory
+from encoding.errors import InputError
+from encoding.info import versions
+from encoding.model import ModelFit, fit_candidate_spaces
+from encoding.reliability import p_snr as compute_p_snr
+from encoding.reliability import snr as compute_snr
+from encoding.reliability import usable_voxels
+from encoding.study import Study, load_study
+from encoding.tsv import write_tsv
+
+FIT_COLUMNS = (
+    "voxel", "roi", "snr", "p_snr", "stationary", "best_space", "cv_r", "test_r",
+    "p_value", "significant", "explained_variance",
+)
+
+
+def _open_stores(paths: Sequence[Path], study: Study):
+    from features.extract import images_sha256
+    from features.store import open_store
+
+    stores, owner = [], {}
+    fingerprint = images_sha256([study.stimuli_train, study.stimuli_test])
+    for path in paths:
+        store = open_store(path)
+        if (store.n_train, store.n_test) != (study.n_train, study.n_test):
+            raise InputError(
+                f"holds {store.n_train} train / {store.n_test} test images, the study has "
+                f"{study.n_train} / {study.n_test}",
+                store.path,
+            )
+        if store.manifest.get("images_sha256") != fingerprint:
+            raise InputError("was extracted from other images than this study's (images_sha256 differs); re-run p2v extract", store.path)
+        for space in store.spaces:
+            if space in owner:
+                raise InputError(f"space {space!r} is also in {owner[space].path}; give each store distinct spaces", store.path)
+            owner[space] = store
+        stores.append(store)
+    return stores, owner
+
+
+@dataclass
+class FitInputs:
+    """A checked request: the study, its feature stores and the candidate spaces, in order."""
+
+    study: Study
+    stores: list
+    owner: dict  # space -> the store holding it
+    candidates: list[str]
+
+
+@dataclass
+class Stationarity:
+    """Steps 1 and 2 of the protocol, per voxel of the study."""
+
+    usable: np.ndarray  # (V,) bool: finite and not constant
+    snr: np.ndarray  # (V,) NaN where not usable
+    p_snr: np.ndarray
+    stationary: np.ndarray  # (V,) bool: usable and p_SNR < threshold
+    fitted: np.ndarray  # indices of the stationary voxels
+    note: np.ndarray  # (V,) object: why a voxel was excluded
+    n_excluded: int
+
+
+@dataclass
+class SpaceFits:
+    """Steps 3-5: the model of every fitted voxel, and how it was computed."""
+
+    model: ModelFit
+    engine: str  # "single-process" | "dask"
+    voxel_batch: int | None
+    seconds: float
+
+
+def check_fit_inputs(study, feature_stores, out: Path, spaces, cv: int, alphas, voxel_batch, force: bool) -> FitInputs:
+    """Everything that can be checked before reading a response: InputError on the first problem."""
+    if out.exists() and not force:
+        raise InputError("already exists; pass --force to overwrite", out)
+    if voxel_batch is not None and voxel_batch < 1:
+        raise InputError(f"--voxel-batch must be at least 1, got {voxel_batch}")
+    study_obj = load_study(study)
+    stores, owner = _open_stores([Path(p) for p in feature_stores], study_obj)
+    candidates = [s for store in stores for s in store.spaces]
+    if spaces:
+        unknown = [s for s in spaces if s not in owner]
+        if unknown:
+            raise InputError(f"unknown space(s) {', '.join(unknown)}; the stores hold {', '.join(candidates)}")
+        candidates = [s for s in candidates if s in set(spaces)]
+    if cv < 2 or cv > study_obj.n_train:
+        raise InputError(f"--cv must be between 2 and the number of training images ({study_obj.n_train}), got {cv}")
+    if alphas is not None and (len(alphas) == 0 or min(alphas) <= 0):
+        raise InputError("--alphas must be positive numbers")
+    return FitInputs(study_obj, stores, owner, candidates)
+
+
+def stationarity_filter(study: Study, p_snr_threshold: float, say) -> Stationarity:
+    """Steps 1-2: exclude unusable voxels, then keep those whose training responses repeat (p_SNR)."""
+    R_train, R_test = study.responses_train, study.responses_test
+    usable = usable_voxels(R_train) & usable_voxels(R_test)
+    n_bad = int((~usable).sum())
+    note = np.array([""] * study.n_voxels, dtype=object)
+    if n_bad:
+        finite = np.isfinite(R_train).all(axis=(0, 1)) & np.isfinite(R_test).all(axis=(0, 1))
+        note[~finite] = "non-finite responses"
+        note[finite & ~usable] = "constant responses"
+        warnings.warn(f"{n_bad} voxel(s) excluded: {int((~finite).sum())} with NaN/Inf, "
+                      f"{int((finite & ~usable).sum())} with constant responses", stacklevel=3)
+        say(f"warning: {n_bad} voxel(s) excluded ({int((~finite).sum())} NaN/Inf, {int((finite & ~usable).sum())} constant)")
+    idx_usable = np.flatnonzero(usable)
+    snr = np.full(study.n_voxels, np.nan)
+    p_snr = np.full(study.n_voxels, np.nan)
+    snr[idx_usable] = compute_snr(np.asarray(R_train[:, :, idx_usable]))
+    p_snr[idx_usable] = compute_p_snr(np.asarray(R_train[:, :, idx_usable]))
+    stationary = usable & (p_snr < p_snr_threshold)
+    fitted = np.flatnonzero(stationary)
+    if len(fitted) == 0:
+        raise InputError(f"no voxel passes the stationarity filter (p_SNR < {p_snr_threshold:g})", study.path)
+    return Stationarity(usable, snr, p_snr, stationary, fitted, note, n_bad)
+
+
+def fit_candidates(inputs: FitInputs, fitted: np.ndarray, *, alphas, cv: int, alpha_per_voxel: bool, p_threshold: float,
+               device: str, voxel_batch, client, workers, scheduler, verbose: bool, say) -> SpaceFits:
+    """Steps 3-5 for the fitted voxels, in this process or on Dask (the same numbers with the same batches)."""
+    study, owner, candidates = inputs.study, inputs.owner, inputs.candidates
+    start = time.perf_counter()
+    if client is not None or workers is not None or scheduler is not None:
+        from encoding.jobs.distributed import dask_client, default_voxel_batch, fit_spaces as fit_on_dask, n_workers
+
+        with dask_client(client, scheduler, workers) as dask:
+            say(f"  fitting {', '.join(candidates)} on Dask ({dask.scheduler.address})")
+            # fixed here and recorded: the batches decide the last bits (a single-process fit with them matches)
+            voxel_batch = voxel_batch or default_voxel_batch(len(fitted), n_workers(dask))
+            model = fit_on_dask(dask, study.path, {s: owner[s].path for s in candidates}, fitted, alphas=alphas,
+                                cv=cv, alpha_per_voxel=alpha_per_voxel, p_threshold=p_threshold, device=device,
+                                voxel_batch=voxel_batch, progress=None if verbose else False)
+        return SpaceFits(model, "dask", voxel_batch, time.perf_counter() - start)
+
+    Y_train = np.asarray(study.responses_train[:, :, fitted], dtype=np.float32).mean(0)
+    Y_test = np.asarray(study.responses_test[:, :, fitted], dtype=np.float32).mean(0)
+
+    def loader(space):
+        def load():
+            X = owner[space].load(space)
+            return X[: study.n_train], X[study.n_train:]
+        return load
+
+    model = fit_candidate_spaces(
+        {s: loader(s) for s in candidates}, Y_train, Y_test, alphas=alphas, cv=cv,
+        alpha_per_voxel=alpha_per_voxel, p_threshold=p_threshold, device=device,
+        progress=lambda s: say(f"  fitting {s} ({owner[s].load(s).shape[1]} features)"), voxel_batch=voxel_batch,
+    )
+    return SpaceFits(model, "single-process", voxel_batch, time.perf_counter() - start)
+
+
+def fit_metadata(inputs: FitInputs, filt: Stationarity, fits: SpaceFits, *, alphas, cv: int, alpha_per_voxel: bool,
+                 p_snr_threshold: float, p_threshold: float, seed: int, device: str) -> dict:
+    """``fit.json``: what was fitted, how, with which versions and how long it took."""
+    study, model = inputs.study, fits.model
+    return {
+        "study": str(Path(study.path).resolve()),
+        "study_name": study.name,
+        "subject": study.subject,
+        "rois": study.rois,
+        "spaces": model.spaces,
+        "stores": [{"path": str(Path(s.path).resolve()), "model": s.manifest.get("model"),
+                    "weights": s.manifest.get("weights"), "spaces": list(s.spaces)} for s in inputs.stores],
+        "alphas": {s: _jsonable(f.alpha) for s, f in model.per_space.items()},
+        "alpha_per_voxel": alpha_per_voxel,
+        "voxel_batch": fits.voxel_batch,
+        "alpha_grid": None if alphas is None else [float(a) for a in alphas],
+        "solver": {s: f.solver for s, f in model.per_space.items()},
+        "cv": cv,
+        "thresholds": {"p_snr": p_snr_threshold, "p": p_threshold},
+        "n_train": study.n_train,
+        "n_test": study.n_test,
+        "n_voxels": study.n_voxels,
+        "n_excluded": filt.n_excluded,
+        "n_stationary": int(len(filt.fitted)),
+        "n_significant": int(model.significant.sum()),
+        "seed": seed,
+        "device": device,
+        "engine": fits.engine,
+        "versions": versions(),
+        "timings": {"fit_s": round(fits.seconds, 3), "total_s": None,
+                    "per_space_s": {s: round(t, 3) for s, t in model.timings.items()}},
+    }
+
+
+#: Per-voxel measures of ``voxels.tsv`` written as ``<column>.nii.gz`` when the study has a mask
+#: (NaN where a voxel has no value: not fitted, or not usable), beside ``best_space.nii.gz``.
+VOLUME_COLUMNS = ("test_r", "cv_r", "p_value", "significant", "explained_variance", "snr", "p_snr", "noise_ceiling",
+                  "joint_test_r", "shared_r2")
+VOLUME_PREFIXES = ("unique_r2__",)
+
+
+def volume_columns(table: dict) -> list[str]:
+    return [c for c in table if c in VOLUME_COLUMNS or c.startswith(VOLUME_PREFIXES)]
+
+
+def _as_float(column) -> np.ndarray:
+    """A voxels.tsv column as float: true/false as 1/0, empty as NaN."""
+    values = np.asarray(column, dtype=object)
+    out = np.full(len(values), np.nan)
+    for i, v in enumerate(values):
+        if isinstance(v, str):
+            out[i] = {"true": 1.0, "false": 0.0}.get(v, np.nan)
+        elif v is not None:
+            out[i] = float(v)
+    return out
+
+
+def write_volumes(tmp: Path, study: Study, table: dict, spaces: list[str]) -> dict:
+    """Every per-voxel measure as a NIfTI on the study mask's grid; ``best_space`` as codes named in a JSON side-car.
+
+    Returns the codes (space -> integer; 0 is "not fitted").
+    """
+    from encoding.nifti import write_volume
+
+    for column in volume_columns(table):
+        write_volume(_as_float(table[column]), study, tmp / f"{column}.nii.gz", fill=np.nan)  # outside the mask: no data
+    codes = {s: k + 1 for k, s in enumerate(spaces)}
+    write_volume(np.array([codes.get(s, 0) for s in table["best_space"]], dtype=float), study,
+                 tmp / "best_space.nii.gz")
+    side_car = {"codes": codes, "0": "not fitted (outside the mask, or failed the stationarity filter)"}
+    (tmp / "best_space.json").write_text(json.dumps(side_car, indent=2) + "\n")
+    return codes
+
+
+def write_fit_directory(out: Path, study: Study, table: dict, model: ModelFit, meta: dict, t0: float,
+                        force: bool) -> None:
+    """``voxels.tsv``, ``fit.json`` and, for a study with a mask, its NIfTI maps: all or nothing."""
+    with atomic_directory(out, force=force) as tmp:
+        write_tsv(tmp / "voxels.tsv", table)
+        if study.mask is not None:
+            meta["best_space_codes"] = write_volumes(tmp, study, table, model.spaces)
+        meta["timings"]["total_s"] = round(time.perf_counter() - t0, 3)
+        (tmp / "fit.json").write_text(json.dumps(meta, indent=2) + "\n")
+
+
+def fit_study(
+    study: str | Path,
+    feature_stores: Sequence[str | Path],
+    out: str | Path,
+    spaces: Sequence[str] | None = None,
+    alphas: Sequence[float] | None = None,
+    cv: int = 5,
+    alpha_per_voxel: bool = False,
+    p_snr_threshold: float = 1e-3,
+    p_threshold: float = 1e-3,
+    device: str = "cpu",
+    seed: int = 0,
+    force: bool = False,
+    verbose: bool = True,
+    client=None,
+    workers: int | None = None,
+    scheduler: str | None = None,
+    voxel_batch: int | None = None,
+) -> Path:
+    """Run the protocol and write the fit directory ``out``; return its path.
+
+    The per-space ridge runs in this process, or on Dask when one of ``client``
+    (a ``distributed.Client``), ``scheduler`` (its address) or ``workers`` (a
+    LocalCluster of that many processes) is given (:mod:`encoding.jobs.distributed`);
+    the fit directory is the same, to the last bit with the same ``voxel_batch``
+    (voxels per task on Dask, per matrix product here; see :class:`RidgeCV`).
+    Nothing in the protocol is random: ``seed`` is recorded only.
+    """
+    t0 = time.perf_counter()
+    say = print if verbose else (lambda *a, **k: None)
+    out = Path(out)
+    inputs = check_fit_inputs(study, feature_stores, out, spaces, cv, alphas, voxel_batch, force)
+    filt = stationarity_filter(inputs.study, p_snr_threshold, say)
+    say(f"{inputs.study.name}: {inputs.study.n_voxels} voxels, {len(filt.fitted)} pass the stationarity filter "
+        f"(p_SNR < {p_snr_threshold:g}); candidate spaces: {', '.join(inputs.candidates)}")
+    fits = fit_candidates(inputs, filt.fitted, alphas=alphas, cv=cv, alpha_per_voxel=alpha_per_voxel,
+                          p_threshold=p_threshold, device=device, voxel_batch=voxel_batch, client=client,
+                          workers=workers, scheduler=scheduler, verbose=verbose, say=say)
+    table = voxel_table(inputs.study, fits.model, filt.fitted, filt.snr, filt.p_snr, filt.stationary, filt.note)
+    meta = fit_metadata(inputs, filt, fits, alphas=alphas, cv=cv, alpha_per_voxel=alpha_per_voxel,
+                        p_snr_threshold=p_snr_threshold, p_threshold=p_threshold, seed=seed, device=device)
+    write_fit_directory(out, inputs.study, table, fits.model, meta, t0, force)
+    n_significant = int(fits.model.significant.sum())
+    say(f"wrote {out}: {n_significant} of {len(filt.fitted)} fitted voxels significant "
+        f"(p < {p_threshold:g}) in {time.perf_counter() - t0:.1f} s")
+    return out
+
+
+def voxel_table(study: Study, model: ModelFit, fitted: np.ndarray, snr, p_snr, stationary, note) -> dict:
+    """The rows of voxels.tsv: every voxel, fit columns empty where not fitted."""
+    n = study.n_voxels
+
+    def spread(values, fill=np.nan, dtype=float):
+        full = np.full(n, fill, dtype=dtype if dtype is not object else object)
+        full[fitted] = values
+        return full
+
+    table = {
+        "voxel": np.arange(n),
+        "roi": np.asarray(study.roi, dtype=object),
+        "snr": snr,
+        "p_snr": p_snr,
+        "stationary": np.where(np.isnan(p_snr), "", np.where(stationary, "true", "false")).astype(object),
+        "best_space": spread(model.best_space, "", object),
+        "cv_r": spread(model.cv_r),
+        "test_r": spread(model.test_r),
+        "p_value": spread(model.p_value),
+        "significant": spread(np.where(model.significant, "true", "false"), "", object),
+        "explained_variance": spread(model.explained_variance),
+    }
+    for s in model.spaces:
+        table[f"cv_r__{s}"] = spread(model.per_space[s].cv_r)
+    for s in model.spaces:
+        table[f"test_r__{s}"] = spread(model.per_space[s].test_r)
+    alpha = np.empty(len(fitted))
+    for s in model.spaces:
+        chosen = model.best_space == s
+        alpha[chosen] = np.broadcast_to(np.asarray(model.per_space[s].alpha, dtype=float), chosen.shape)[chosen]
+    table["alpha"] = spread(alpha)  # ridge penalty of the best space, for refits (tuning)
+    table["note"] = note
+    return table
+
+
+def _jsonable(alpha):
+    if np.ndim(alpha) == 0:
+        return float(alpha)
+    values, counts = np.unique(np.asarray(alpha), return_counts=True)
+    return {"per_voxel": True, "distinct": {repr(float(v)): int(c) for v, c in zip(values, counts)}}

@@ -1,0 +1,195 @@
+"""Spectral bases: one eigendecomposition per fold gives the ridge solution of every alpha; the folds."""
+from __future__ import annotations
+
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .kernels import zscore_features, zscore_kernel
+
+SOLVERS = ("auto", "primal", "dual")
+
+
+@dataclass
+class SpectralBasis:
+    """Ridge solutions for every alpha from one eigendecomposition.
+
+    For centred training targets ``Y`` (n_train, V), the solution at ``alpha`` is
+    ``expand @ diag(1 / (eigenvalues + alpha)) @ project @ Y``: predictions on
+    the held-out rows of a fold (``expand`` = test projections, centred over the
+    held-out rows) or the fitted weights (``expand`` = eigenvectors; dual
+    coefficients in the dual form, feature weights in the primal form).
+
+    Attributes
+    ----------
+    eigenvalues : Tensor of shape (r,)
+    project : Tensor of shape (r, n_train)
+        Maps training targets into the eigenbasis.
+    expand : Tensor of shape (m, r)
+        Held-out predictions ignore the targets' training mean (the centring
+        is built in); the refit solution needs centred targets.
+    train, test : ndarray of int or None
+        The fold's rows (None for the refit on all rows).
+    """
+
+    eigenvalues: torch.Tensor
+    project: torch.Tensor
+    expand: torch.Tensor
+    train: np.ndarray | None = None
+    test: np.ndarray | None = None
+
+
+def _centre(M: torch.Tensor, dim: int) -> torch.Tensor:
+    return M - M.mean(dim, keepdim=True)
+
+
+def _map_side_by_side(fn, items: list, device) -> list:
+    """``[fn(item) for item in items]``; on CPU, side by side in a pool of torch's thread count.
+
+    LAPACK's threaded eigh synchronises its threads thousands of times: on a
+    busy 2-core machine one after the other took 10x longer (six 1008 x 1008:
+    7-9 s on 2 threads, AMD EPYC Zen 3, a niced job on the other core), side by
+    side 0.8-1.7 s. The process's thread count is left alone (setting it, even
+    for a while, races with another fit in the same process: Dask threads,
+    notebooks).
+    """
+    if torch.device(device).type != "cpu":
+        return [fn(item) for item in items]
+    with ThreadPoolExecutor(max(1, min(torch.get_num_threads(), len(items)))) as pool:
+        return list(pool.map(fn, items))
+
+
+def _eigh(M: torch.Tensor):
+    s, U = torch.linalg.eigh(M)  # reads the lower triangle only: no need to symmetrise
+    # Rounding leaves null eigenvalues slightly negative; they are zero
+    return s.clamp_min(0), U
+
+
+def _centred_block(M: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:
+    """``M[rows][:, cols]`` with its row and column means removed (one copy)."""
+    B = M[rows[:, None], cols]
+    B -= B.mean(1, keepdim=True)
+    B -= B.mean(0, keepdim=True)
+    return B
+
+
+def _rows(index, n, device):
+    return torch.arange(n, device=device) if index is None else torch.as_tensor(index, device=device)
+
+
+def dual_bases(K: torch.Tensor, splits, dtype=None) -> list[SpectralBasis]:
+    """Spectral bases of kernel ridge, one per ``(train, test)`` split of the rows of ``K``.
+
+    The fold's kernel is centred by its training rows (features centred by the
+    fold's training mean): ``C K_tr C`` with ``C = I - 11^T / n_tr``. ``expand``
+    is the held-out kernel, centred over both its training columns and its
+    held-out rows, times the eigenvectors. A split ``(None, None)`` is the refit
+    on all rows: ``expand`` is the eigenvectors and the solution is the dual
+    coefficients (for targets centred by their mean).
+    """
+    dtype = dtype or K.dtype
+    K64 = K.to(torch.float64)
+
+    def basis(split):
+        train, test = split
+        rows = _rows(train, K.shape[0], K.device)
+        s, U = _eigh(_centred_block(K64, rows, rows))
+        expand = U if test is None else _centred_block(K64, _rows(test, 0, K.device), rows) @ U
+        return SpectralBasis(s.to(dtype), U.T.to(dtype), expand.to(dtype), train, test)
+
+    return _map_side_by_side(basis, list(splits), K.device)
+
+
+def primal_bases(Xz: torch.Tensor, splits, dtype=None) -> list[SpectralBasis]:
+    """Spectral bases of primal ridge, one per ``(train, test)`` split of the rows of ``Xz``.
+
+    With ``X_tr`` centred by the fold's training mean, ``X_tr^T X_tr = W
+    diag(s) W^T`` and ``project = W^T X_tr^T``. ``expand`` is the held-out rows,
+    centred over themselves, times ``W``; for the refit split ``(None, None)``,
+    ``expand = W`` and the solution is the feature weights.
+    """
+    dtype = dtype or Xz.dtype
+    X64 = Xz.to(torch.float64)
+
+    def basis(split):
+        train, test = split
+        X_tr = _centre(X64[_rows(train, Xz.shape[0], Xz.device)], 0)
+        s, W = _eigh(X_tr.T @ X_tr)
+        expand = W if test is None else _centre(X64[_rows(test, 0, Xz.device)], 0) @ W
+        return SpectralBasis(s.to(dtype), (X_tr @ W).T.to(dtype), expand.to(dtype), train, test)
+
+    return _map_side_by_side(basis, list(splits), Xz.device)
+
+
+def resolve_solver(solver: str, n: int, p: int) -> str:
+    """``"auto"`` is the primal form when features are fewer than samples, else the dual (kernel) form."""
+    if solver not in SOLVERS:
+        raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
+    return solver if solver != "auto" else ("primal" if p < n else "dual")
+
+
+@dataclass
+class FittedBases:
+    """Everything the fit needs from the training features: the bases of every fold and of the refit.
+
+    Attributes
+    ----------
+    solver : {"primal", "dual"}
+    mean, scale : ndarray of shape (p,)
+        Training statistics of the z-scoring (float64).
+    folds : list of SpectralBasis
+        One per CV split.
+    full : SpectralBasis
+        The refit on all training rows.
+    offset : Tensor of shape (n,) or (p,)
+        Training mean of the kernel's rows (dual) or of ``Xz`` (primal): the
+        refit centres exactly; what ``Xz``'s rounded centring leaves over goes
+        into the intercept.
+    """
+
+    solver: str
+    mean: np.ndarray
+    scale: np.ndarray
+    folds: list[SpectralBasis]
+    full: SpectralBasis
+    offset: torch.Tensor
+
+
+def fitted_bases(X, splits, solver: str = "auto", chunk_size=None, *, device="cpu", dtype=torch.float32,
+                 progress=None) -> FittedBases:
+    """Z-score ``X`` (n, p), then the spectral bases of every split and of the refit (see :func:`resolve_solver`)."""
+    solver = resolve_solver(solver, *X.shape)
+    common = dict(device=device, dtype=dtype)
+    if solver == "dual":
+        zk = zscore_kernel(X, chunk_size, progress=progress, **common)
+        *folds, full = dual_bases(zk.kernel, list(splits) + [(None, None)])
+        return FittedBases(solver, zk.mean, zk.scale, folds, full, zk.kernel.mean(0))
+    zf = zscore_features(X, chunk_size, **common)
+    *folds, full = primal_bases(zf.features, list(splits) + [(None, None)])
+    return FittedBases(solver, zf.mean, zf.scale, folds, full, zf.features.mean(0))
+
+
+def kfold_splits(n: int, cv) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``cv`` contiguous folds in scikit-learn ``KFold(cv, shuffle=False)`` order,
+    or ``cv`` itself as a list of ``(train, test)`` index arrays."""
+    if isinstance(cv, (int, np.integer)):
+        if not 2 <= cv <= n:
+            raise ValueError(f"cv must be between 2 and n_samples={n}, got {cv}")
+        # KFold's fold sizes: the first n % cv folds have one row more
+        sizes = np.full(cv, n // cv)
+        sizes[: n % cv] += 1
+        stops = np.cumsum(sizes)
+        rows = np.arange(n)
+        return [(np.concatenate([rows[: b - s], rows[b:]]), rows[b - s : b]) for s, b in zip(sizes, stops)]
+    splits = [(np.asarray(tr, dtype=np.int64).ravel(), np.asarray(te, dtype=np.int64).ravel()) for tr, te in cv]
+
+    def valid(rows):
+        return len(rows) >= 2 and rows.min() >= 0 and rows.max() < n
+
+    if not splits or not all(valid(tr) and valid(te) for tr, te in splits):
+        raise ValueError(f"cv splits must hold at least 2 train and 2 test indices within 0..{n - 1}")
+    return splits
+
+

@@ -1,0 +1,219 @@
+"""``RidgeCV``: the scikit-learn style estimator that composes the solver functions."""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from ..stats import pearson_r
+from .bases import fitted_bases, kfold_splits, resolve_solver
+from .kernels import _column_chunks, _to_torch, _zscored_columns, compute_dtype, cross_kernel, zscore_features
+from .scores import _voxel_batches, cv_scores, default_alphas, refit, select_alphas
+
+
+def _check_2d(A, name: str):
+    # Memory maps pass through untouched (no copy); anything else becomes an array
+    if not isinstance(A, np.ndarray):
+        A = np.asarray(A)
+    if A.ndim != 2:
+        raise ValueError(f"{name} must be 2-D, got shape {A.shape}")
+    if not (np.issubdtype(A.dtype, np.number) or A.dtype == bool):
+        raise ValueError(f"{name} must be numeric, got dtype {A.dtype}")
+    return A
+
+
+def _check_alphas(alphas) -> np.ndarray:
+    a = default_alphas() if alphas is None else np.atleast_1d(np.asarray(alphas, dtype=np.float64))
+    if a.ndim != 1 or a.size == 0 or not np.all(np.isfinite(a)) or np.any(a <= 0):
+        raise ValueError(f"alphas must be a non-empty 1-D sequence of finite values > 0, got {alphas!r}")
+    return a
+
+
+def column_means(Y, batch: int = 8192) -> np.ndarray:
+    """float64 column means of ``Y`` (the targets' training means), read in batches; raises on non-finite values.
+
+    Each column's mean needs only that column, so any batching gives the same values.
+    """
+    out = np.empty(Y.shape[1])
+    for cols in _voxel_batches(Y.shape[1], batch):
+        block = np.asarray(Y[:, cols], dtype=np.float64)
+        if not np.isfinite(block).all():
+            raise ValueError("Y has non-finite values (remove those voxels before fitting)")
+        out[cols] = block.mean(0)
+    return out
+
+
+def intercept(y_mean: np.ndarray, offset: torch.Tensor, weights: np.ndarray) -> np.ndarray:
+    """``mean(Y) - mean(Xz) @ w`` (V,): the targets' means, plus what the rounded centring of ``Xz`` left over."""
+    return y_mean - offset.cpu().double().numpy() @ weights
+
+
+def new_data_factor(X_new, solver: str, X_fit, mean, scale, bound: float, chunk_size, *, device, dtype,
+                    progress=None) -> torch.Tensor:
+    """The left factor of predictions for new rows: ``Z(X_new) Z(X_fit)^T`` (dual) or ``Z(X_new)`` (primal).
+
+    New rows are z-scored with the training statistics and clipped to ``+-bound``
+    (the module docstring); predictions are ``factor @ weights + intercept``.
+    """
+    if solver == "dual":
+        left = cross_kernel(X_new, X_fit, mean, scale, chunk_size, device=device, dtype=dtype, progress=progress,
+                            bound=bound)
+    else:
+        left = zscore_features(X_new, chunk_size, mean, scale, device=device, dtype=dtype, bound=bound).features
+    if not torch.isfinite(left).all():
+        raise ValueError("X has non-finite values")
+    return left
+
+
+def predict_batched(left: torch.Tensor, weights: np.ndarray, voxel_batch: int, *, device, dtype) -> np.ndarray:
+    """``left @ weights`` (n_new, V), ``voxel_batch`` columns of the weights at a time."""
+    out = np.empty((left.shape[0], weights.shape[1]), dtype=weights.dtype)
+    for batch in _voxel_batches(weights.shape[1], voxel_batch):
+        out[:, batch] = (left @ _to_torch(weights[:, batch], device, dtype)).cpu().numpy()
+    return out
+
+
+class RidgeCV:
+    """Multi-voxel ridge regression with alpha chosen by K-fold cross-validation.
+
+    See the module docstring for the protocol (z-scoring, folds, scoring, alpha
+    selection, primal/dual forms).
+
+    Parameters
+    ----------
+    alphas : array-like of shape (A,), optional
+        Grid of regularisation strengths (> 0); default :func:`default_alphas`.
+    cv : int or iterable of (train, test) index arrays, default 5
+        Number of contiguous folds (scikit-learn ``KFold`` order), or the folds.
+    alpha_per_voxel : bool, default False
+        Choose one alpha per voxel instead of one shared by all voxels.
+    device : str, default "cpu"
+        Torch device for all computations.
+    solver : {"auto", "primal", "dual"}, default "auto"
+        "auto" takes "primal" when ``p < n``, else "dual".
+    chunk_size : int or None, default 8192
+        Feature columns read and z-scored at a time (None: all at once).
+    voxel_batch : int or None
+        Voxels per batch of CV predictions, refit and prediction (None: about
+        32 MiB of CV predictions, 4,096 voxels per refit, 8,192 per prediction).
+        The matrix products of a batch depend on its width, so two fits agree to
+        the last bit only with the same batches (a Dask fit gives its batch size).
+    progress : bool or None
+        Show tqdm progress bars (None: only on a terminal).
+
+    Attributes
+    ----------
+    alpha_ : float, or ndarray of shape (V,) when ``alpha_per_voxel``
+    cv_scores_ : ndarray of shape (V,)
+        Mean over folds of the held-out Pearson r, at the chosen alpha.
+    cv_scores_all_ : ndarray of shape (A, V)
+        The same for every alpha of the grid.
+    cv_components_ : list of int
+        Per fold, how many components served all alphas (see :class:`AlphaComponents`).
+    alphas_ : ndarray of shape (A,)
+    mean_, scale_ : ndarray of shape (p,)
+        Training feature statistics (z-scoring).
+    intercept_ : ndarray of shape (V,)
+    solver_ : {"primal", "dual"}
+    coef_ : ndarray of shape (p, V)
+        Primal form only: weights of the z-scored features.
+    dual_coef_ : ndarray of shape (n, V)
+        Dual form only; ``X_fit_`` keeps a reference to the training features.
+    """
+
+    def __init__(self, alphas=None, cv=5, alpha_per_voxel=False, device="cpu", *, solver="auto",
+                 chunk_size=8192, voxel_batch=None, progress=None):
+        self.alphas = alphas
+        self.cv = cv
+        self.alpha_per_voxel = alpha_per_voxel
+        self.device = device
+        self.solver = solver
+        self.chunk_size = chunk_size
+        self.voxel_batch = voxel_batch
+        self.progress = progress
+
+    def fit(self, X, Y) -> "RidgeCV":
+        """Fit on training features ``X`` (n, p) and responses ``Y`` (n, V); arrays or memmaps."""
+        X, Y = _check_2d(X, "X"), _check_2d(Y, "Y")
+        n, p = X.shape
+        if Y.shape[0] != n:
+            raise ValueError(f"X and Y must have the same number of rows, got {n} and {Y.shape[0]}")
+        solver = resolve_solver(self.solver, n, p)
+        alphas = _check_alphas(self.alphas)
+        splits = kfold_splits(n, self.cv)
+        device, dtype = torch.device(self.device), compute_dtype(X.dtype)
+        common = dict(device=device, dtype=dtype, progress=self.progress)
+
+        y_mean = column_means(Y)
+        fb = fitted_bases(X, splits, solver, self.chunk_size, **common)
+        cv = cv_scores(fb.folds, Y, alphas, y_mean=y_mean, voxel_batch=self.voxel_batch, **common)
+        fb.folds.clear()  # the fold bases end with the CV: not held through the refit
+        mean_scores = cv.scores.mean(0)
+        choice = select_alphas(mean_scores, alphas, self.alpha_per_voxel)
+        weights = refit(fb.full, Y, alphas, choice.index, shared=not self.alpha_per_voxel, y_mean=y_mean,
+                        voxel_batch=self.voxel_batch or 4096, **common)
+
+        self.alphas_ = alphas
+        self.cv_splits_ = splits
+        self.cv_scores_all_ = mean_scores
+        self.cv_components_ = cv.components
+        self.cv_scores_ = choice.cv_scores
+        self.alpha_index_ = choice.index
+        self.alpha_ = choice.alphas if self.alpha_per_voxel else float(choice.alphas[0])
+        self.mean_, self.scale_ = fb.mean, fb.scale
+        self.z_bound_ = float(np.sqrt(n))  # new data's z-scores are clipped here (module docstring)
+        self.intercept_ = intercept(y_mean, fb.offset, weights)
+        self.solver_, self.n_features_in_, self.dtype_ = solver, p, dtype
+        if solver == "dual":
+            self.dual_coef_, self.X_fit_ = weights, X
+        else:
+            self.coef_ = weights
+        return self
+
+    def _check_fitted_input(self, X):
+        if not hasattr(self, "solver_"):
+            raise RuntimeError("this RidgeCV is not fitted yet; call fit(X, Y) first")
+        X = _check_2d(X, "X")
+        if X.shape[1] != self.n_features_in_:
+            raise ValueError(f"X has {X.shape[1]} features, the model was fitted with {self.n_features_in_}")
+        return X
+
+    def predict(self, X) -> np.ndarray:
+        """Predicted responses (n_new, V) for features ``X`` (n_new, p), in the fit's precision."""
+        pred = self._predict_without_intercept(X)
+        return pred + self.intercept_.astype(pred.dtype)
+
+    def _predict_without_intercept(self, X) -> np.ndarray:
+        X = self._check_fitted_input(X)
+        device, dtype = torch.device(self.device), self.dtype_
+        left = new_data_factor(X, self.solver_, getattr(self, "X_fit_", None), self.mean_, self.scale_, self.z_bound_,
+                               self.chunk_size, device=device, dtype=dtype, progress=self.progress)
+        weights = self.dual_coef_ if self.solver_ == "dual" else self.coef_
+        return predict_batched(left, weights, self.voxel_batch or 8192, device=device, dtype=dtype)
+
+    def score(self, X, Y) -> np.ndarray:
+        """Pearson r (V,) between ``predict(X)`` and ``Y``; 0 where a column is constant, as the CV scores count it."""
+        Y = _check_2d(Y, "Y")
+        if Y.shape[0] != np.shape(X)[0]:
+            raise ValueError(f"X and Y must have the same number of rows, got {np.shape(X)[0]} and {Y.shape[0]}")
+        # r ignores the intercept; in float32, adding it first would round away
+        # the variation of strongly regularised predictions
+        return np.nan_to_num(pearson_r(Y, self._predict_without_intercept(X)), nan=0.0)
+
+    def coef_for(self, voxels) -> np.ndarray:
+        """Primal weights (p, len(voxels)) of the z-scored features for a few voxels.
+
+        In the dual form this is ``Xz_train^T @ dual_coef_[:, voxels]``, computed
+        ``chunk_size`` features at a time without forming ``Xz_train``.
+        """
+        if not hasattr(self, "solver_"):
+            raise RuntimeError("this RidgeCV is not fitted yet; call fit(X, Y) first")
+        voxels = np.atleast_1d(np.asarray(voxels))
+        if self.solver_ == "primal":
+            return self.coef_[:, voxels]
+        device, dtype = torch.device(self.device), self.dtype_
+        dual = _to_torch(self.dual_coef_[:, voxels], device, dtype)
+        out = np.empty((self.n_features_in_, dual.shape[1]), dtype=self.dual_coef_.dtype)
+        for cols in _column_chunks(self.n_features_in_, self.chunk_size):
+            Z = _zscored_columns(self.X_fit_, cols, self.mean_, self.scale_, device=device, dtype=dtype)[0]
+            out[cols] = (Z.T @ dual).cpu().numpy()
+        return out

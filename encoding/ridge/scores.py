@@ -1,0 +1,253 @@
+"""Cross-validation scores of every alpha, the alpha choice, and the refit on all training rows."""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from .bases import SpectralBasis, _centre
+from .kernels import _bar, _columns, _to_torch
+
+
+def default_alphas() -> np.ndarray:
+    """The default alpha grid for z-scored features, ``np.logspace(0, 9, 20)``."""
+    return np.logspace(0, 9, 20)
+
+
+
+def _voxel_batches(V: int, batch: int) -> list[slice]:
+    return [slice(start, min(start + batch, V)) for start in range(0, V, batch)]
+
+
+@dataclass
+class AlphaComponents:
+    """A fold's predictions for every alpha, as combinations of K <= A components.
+
+    With ``d_a = 1 / (eigenvalues + alpha_a)``, the held-out predictions are
+    ``expand diag(d_a) project Y``. The rows ``d_a``, weighted by the norms of
+    ``expand``'s columns (how much each eigendirection reaches the held-out
+    rows) and normalised (r ignores scale), have a rapidly decaying spectrum:
+    alphas far below or above the eigenvalues give nearly the same profile. An
+    SVD truncated at the float precision gives ``d_a ~ coef[a] @ profiles``,
+    so one product with K m rows (not A m) yields every alpha's predictions,
+    to working precision.
+
+    Attributes
+    ----------
+    coef : Tensor of shape (A, K)
+        Combination of the components giving each alpha's (scaled) predictions.
+    right_t, left_t : Tensor or None, Tensor of shape (., K m)
+        The components' predictions, voxels first, are ``(Y^T @ right_t) @
+        left_t`` when ``right_t`` is given, else ``Y^T @ left_t``.
+    """
+
+    coef: torch.Tensor
+    right_t: torch.Tensor | None
+    left_t: torch.Tensor
+
+
+def alpha_components(basis: SpectralBasis, alphas, n_targets: int, rtol: float | None = None) -> AlphaComponents:
+    """The :class:`AlphaComponents` of a fold's basis for ``n_targets`` voxels.
+
+    ``rtol`` truncates the SVD; its default, ``sqrt(n_train) * eps`` of the
+    basis' dtype, is the relative rounding error of the products that use the
+    components (sums over ``n_train`` rows), so the truncation stays below the
+    precision the predictions have anyway (measured: CV r within 1.1e-6 of
+    the untruncated components in float32, with 7-9 components instead of
+    10-11). ``expand diag(profile_k)`` (K m, r) is multiplied into ``project``
+    once when that is cheaper for ``n_targets`` voxels (the dual form), and
+    kept factored when the rank r is small (the primal form, few features).
+    """
+    dtype = basis.expand.dtype
+    rtol = math.sqrt(basis.project.shape[1]) * torch.finfo(dtype).eps if rtol is None else rtol
+    s = basis.eigenvalues.double()
+    alphas = torch.as_tensor(np.asarray(alphas, dtype=np.float64), device=s.device)
+    weight = basis.expand.double().norm(dim=0)  # (r,)
+    D = weight[None, :] / (s[None, :] + alphas[:, None])
+    D = D / D.norm(dim=1, keepdim=True).clamp_min(torch.finfo(torch.float64).tiny)
+    # SVD of the tall transpose: LAPACK took 50x longer on the wide (A x r) matrix
+    W, sigma, Zt = torch.linalg.svd(D.T, full_matrices=False)
+    U, Vt = Zt.T, W.T
+    K = max(1, int((sigma > rtol * sigma[0]).sum()))
+    reached = weight > 0
+    # Unweighting: directions that do not reach the held-out rows get profile 0
+    profiles = torch.where(reached, Vt[:K] / torch.where(reached, weight, 1.0), 0.0).to(dtype)
+    coef = (U[:, :K] * sigma[:K]).to(dtype)
+    left = (basis.expand[None, :, :] * profiles[:, None, :]).reshape(-1, basis.expand.shape[1])
+    (Km, r), n_train = left.shape, basis.project.shape[1]
+    if r * (Km + n_train) * n_targets < Km * n_train * (n_targets + r):
+        return AlphaComponents(coef, basis.project.T.contiguous(), left.T.contiguous())
+    # Predictions ignore a constant added to the targets in exact arithmetic;
+    # centring the rows keeps it so after rounding
+    return AlphaComponents(coef, None, _centre(left @ basis.project, 1).T.contiguous())
+
+
+def _runs(index: np.ndarray) -> list[tuple[int, int, int]]:
+    """``index`` as runs of consecutive values: ``(start, stop, position in index)``."""
+    index = np.asarray(index)
+    breaks = np.flatnonzero(np.diff(index) != 1) + 1
+    starts = np.concatenate([[0], breaks])
+    stops = np.concatenate([breaks, [len(index)]])
+    return [(int(index[a]), int(index[b - 1]) + 1, int(a)) for a, b in zip(starts, stops)]
+
+
+def _gather_columns(M: torch.Tensor, runs) -> torch.Tensor:
+    """The columns of ``M`` listed by ``runs`` (see :func:`_runs`)."""
+    if len(runs) == 1:
+        start, stop, _ = runs[0]
+        return M[:, start:stop]
+    index = np.concatenate([np.arange(start, stop) for start, stop, _ in runs])
+    return M.index_select(1, torch.as_tensor(index, device=M.device))
+
+
+def _rows_times(M: torch.Tensor, runs, B: torch.Tensor) -> torch.Tensor:
+    """``M[:, index] @ B`` without gathering columns: one product per run.
+
+    Contiguous folds have at most two runs; column gathers of the voxels-first
+    targets cost as much as a fifth of the product they feed (measured).
+    """
+    if len(runs) > 8:
+        return _gather_columns(M, runs) @ B
+    (start, stop, at), *rest = runs
+    out = M[:, start:stop] @ B[at : at + stop - start]
+    for start, stop, at in rest:
+        out.addmm_(M[:, start:stop], B[at : at + stop - start])
+    return out
+
+
+@dataclass
+class CVScores:
+    """Held-out Pearson r of every fold, alpha and voxel.
+
+    Attributes
+    ----------
+    scores : ndarray of shape (n_folds, A, V), float64
+    components : list of int
+        Per fold, the number K of :class:`AlphaComponents` computed.
+    """
+
+    scores: np.ndarray
+    components: list[int]
+
+
+def cv_scores(bases: Sequence[SpectralBasis], Y, alphas, *, y_mean=None, voxel_batch=None, n_targets=None,
+              device="cpu", dtype=torch.float32, progress=None) -> CVScores:
+    """Pearson r on each fold's held-out rows, for every alpha and voxel.
+
+    Parameters
+    ----------
+    bases : sequence of SpectralBasis
+        One per fold (from :func:`dual_bases` or :func:`primal_bases`).
+    Y : ndarray or memmap of shape (n, V)
+        Training targets; read ``voxel_batch`` columns at a time.
+    alphas : array of shape (A,)
+    y_mean : ndarray of shape (V,), optional
+        Training mean of ``Y``, subtracted first so that no fold sees large
+        offsets (mathematically the fold centring already removes them).
+    n_targets : int, optional
+        Voxels of the whole fit when ``Y`` is one batch of it (default ``V``):
+        the form of the alpha components is chosen for the fit, so that every
+        voxel's sums are the same whichever batch it is scored in.
+
+    Returns
+    -------
+    CVScores
+    """
+    n, V = Y.shape
+    A = len(alphas)
+    np_dtype = np.float64 if dtype == torch.float64 else np.float32
+    y_mean = np.zeros(V, dtype=np_dtype) if y_mean is None else np.asarray(y_mean).astype(np_dtype)
+    scores = np.zeros((len(bases), A, V))
+    comps = [alpha_components(basis, alphas, n_targets or V) for basis in bases]
+    # pp[a] = sum_kl c_ak c_al gram_kl: one product with the (K K, A) outer products
+    coef_pairs = [(c.coef[:, :, None] * c.coef[:, None, :]).reshape(A, -1).T.contiguous() for c in comps]
+    rows = [(_runs(b.train), _runs(b.test)) for b in bases]
+    # one batch of component predictions (batch x K m) near 32 MiB
+    batch_size = voxel_batch or max(64, 2**23 // max(c.left_t.shape[1] for c in comps))
+    bar = tqdm(total=V, disable=None if progress is None else not progress, leave=False, desc="ridge CV", unit="voxel")
+    for batch in _voxel_batches(V, batch_size):
+        # voxels first (batch, n): every fold reads its rows as contiguous columns
+        Y_t = (_columns(Y, batch, device, dtype) - _to_torch(y_mean[batch], device, dtype)).T.contiguous()
+        for f, (comp, pairs, (train, test)) in enumerate(zip(comps, coef_pairs, rows)):
+            K = comp.coef.shape[1]
+            first = comp.left_t if comp.right_t is None else comp.right_t
+            G = _rows_times(Y_t, train, first)
+            if comp.right_t is not None:
+                G = G @ comp.left_t
+            G = G.view(G.shape[0], K, -1)  # (batch, K, m): the components' held-out predictions
+            Y_te_t = _centre(_gather_columns(Y_t, test), 1)
+            # per voxel, over the held-out rows: pred_a . pred_a = c_a^T (G G^T) c_a, pred_a . y = c_a^T (G y)
+            pp = torch.bmm(G, G.transpose(1, 2)).reshape(G.shape[0], -1) @ pairs
+            cross = torch.bmm(G, Y_te_t[:, :, None])[:, :, 0] @ comp.coef.T
+            yy = torch.linalg.vecdot(Y_te_t, Y_te_t, dim=-1)
+            pp, cross, yy = (t.cpu().numpy().astype(np.float64) for t in (pp, cross, yy))
+            denom = np.sqrt(pp.clip(0) * yy[:, None])
+            scores[f, :, batch] = np.divide(cross, denom, out=np.zeros_like(denom), where=denom > 0).T
+        bar.update(Y_t.shape[0])
+    components = [c.coef.shape[1] for c in comps]
+    bar.close()
+    return CVScores(scores, components)
+
+
+@dataclass
+class AlphaChoice:
+    """The chosen alpha(s) and their CV scores.
+
+    Attributes
+    ----------
+    index : ndarray of int, shape (V,)
+        Index into the alpha grid, per voxel (all equal when shared).
+    alphas : ndarray of shape (V,)
+    cv_scores : ndarray of shape (V,)
+        Mean CV r at each voxel's alpha.
+    """
+
+    index: np.ndarray
+    alphas: np.ndarray
+    cv_scores: np.ndarray
+
+
+def select_alphas(mean_scores: np.ndarray, alphas, per_voxel: bool) -> AlphaChoice:
+    """Choose from the (A, V) fold-mean CV scores: per voxel, or shared (best voxel mean)."""
+    A, V = mean_scores.shape
+    index = mean_scores.argmax(0) if per_voxel else np.full(V, mean_scores.mean(1).argmax())
+    return AlphaChoice(index, np.asarray(alphas, dtype=np.float64)[index], mean_scores[index, np.arange(V)])
+
+
+def refit(basis: SpectralBasis, Y, alphas, alpha_index, *, shared: bool, y_mean=None, voxel_batch=4096,
+          n_targets=None, device="cpu", dtype=torch.float32, progress=None) -> np.ndarray:
+    """Weights on all training rows, voxel ``v`` at ``alphas[alpha_index[v]]``.
+
+    ``shared`` says that one alpha serves every voxel of the fit, and
+    ``n_targets`` how many voxels the fit has when ``Y`` is one batch of it
+    (default ``V``): with both, the order of the sums depends on the fit, not on
+    the batch, so a fit split over workers computes what one process does.
+
+    Returns the dual coefficients (n, V) for a :func:`dual_bases` refit basis, the weights of
+    the z-scored features (p, V) for a :func:`primal_bases` one.
+    """
+    n, V = Y.shape
+    alphas_t = torch.as_tensor(np.asarray(alphas, dtype=np.float64), device=device, dtype=dtype)
+    d = 1.0 / (basis.eigenvalues[:, None] + alphas_t[None, :])  # (r, A)
+    out = np.empty((basis.expand.shape[0], V), dtype=np.float64 if dtype == torch.float64 else np.float32)
+    alpha_index = np.asarray(alpha_index)
+    index = torch.as_tensor(alpha_index, device=device)
+    (m, r), n_train = basis.expand.shape, basis.project.shape[1]
+    # One alpha for all voxels: forming the (m, n_train) solution operator once
+    # halves the work when there are more voxels than rows
+    single = None
+    n_targets = n_targets or V
+    if shared and m * r * n_train + m * n_train * n_targets < r * (n_train + m) * n_targets:
+        single = (basis.expand * d[:, alpha_index[0]]) @ basis.project
+    for batch in _bar(_voxel_batches(V, voxel_batch), progress, desc="ridge refit"):
+        Yb = _columns(Y, batch, device, dtype)
+        if y_mean is not None:
+            Yb = Yb - torch.as_tensor(y_mean[batch], device=device, dtype=dtype)
+        w = single @ Yb if single is not None else basis.expand @ (d[:, index[batch]] * (basis.project @ Yb))
+        out[:, batch] = w.cpu().numpy()
+    return out
+
