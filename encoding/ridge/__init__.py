@@ -52,17 +52,19 @@ Protocol
 The package, one concept per module: :mod:`.kernels` (z-scoring, Gram and
 cross kernels), :mod:`.bases` (spectral bases of the folds, primal or dual),
 :mod:`.scores` (CV scores of every alpha, the alpha choice, the refit) and
-:mod:`.estimator` (:class:`RidgeCV`, which composes them).
+:mod:`.estimator` (:class:`RidgeCV`, which composes them), :mod:`.banded`
+(:class:`BandedRidgeCV`, one model over several spaces with a penalty per space).
 """
 from __future__ import annotations
 
+from .banded import BandedRidgeCV, dirichlet_candidates
 from .bases import SOLVERS, FittedBases, SpectralBasis, dual_bases, fitted_bases, kfold_splits, primal_bases, resolve_solver
-from .estimator import RidgeCV, column_means, intercept, new_data_factor, predict_batched
+from .estimator import NotFittedError, RidgeCV, column_means, intercept, new_data_factor, predict_batched
 from .kernels import ZScoredFeatures, ZScoredKernel, compute_dtype, cross_kernel, zscore_features, zscore_kernel
 from .scores import (AlphaChoice, AlphaComponents, CVScores, alpha_components, cv_scores, default_alphas, refit,
                      select_alphas)
 
-__all__ = ["SOLVERS", "AlphaChoice", "AlphaComponents", "CVScores", "FittedBases", "RidgeCV", "SpectralBasis",
+__all__ = ["SOLVERS", "NotFittedError", "AlphaChoice", "BandedRidgeCV", "dirichlet_candidates", "AlphaComponents", "CVScores", "FittedBases", "RidgeCV", "SpectralBasis",
            "ZScoredFeatures", "ZScoredKernel", "alpha_components", "column_means", "compute_dtype", "cross_kernel",
            "cv_scores", "default_alphas", "intercept", "new_data_factor", "predict_batched", "dual_bases", "fitted_bases", "kfold_splits", "primal_bases", "refit",
            "resolve_solver", "select_alphas", "zscore_features", "zscore_kernel"]

@@ -2,7 +2,12 @@
 from __future__ import annotations
 
 import numpy as np
+import scipy.sparse as _sparse
 import torch
+from sklearn.base import BaseEstimator, MultiOutputMixin, RegressorMixin
+from sklearn.exceptions import NotFittedError as _SklearnNotFittedError
+from sklearn.utils import check_array
+from sklearn.utils.validation import validate_data
 
 from ..stats import pearson_r
 from .bases import fitted_bases, kfold_splits, resolve_solver
@@ -10,14 +15,40 @@ from .kernels import _column_chunks, _to_torch, _zscored_columns, compute_dtype,
 from .scores import _voxel_batches, cv_scores, default_alphas, refit, select_alphas
 
 
+class NotFittedError(_SklearnNotFittedError, RuntimeError):
+    """Raised by a method that needs a fitted estimator.
+
+    scikit-learn's ``NotFittedError`` (a ``ValueError`` and ``AttributeError``),
+    and a ``RuntimeError`` as this package raised before it became a
+    scikit-learn estimator.
+    """
+
+
 def _check_2d(A, name: str):
-    # Memory maps pass through untouched (no copy); anything else becomes an array
-    if not isinstance(A, np.ndarray):
-        A = np.asarray(A)
+    """``A`` as a 2-D numeric array, validated as scikit-learn does, memory maps untouched.
+
+    Memory maps pass through as they are (no copy, no scan: they may be larger
+    than memory; non-finite values are found chunk by chunk later). Anything
+    else goes through :func:`sklearn.utils.check_array` (lists, data frames,
+    object arrays of numbers; complex and sparse input refused) without its
+    finiteness scan, which the fit does per chunk with its own message.
+    """
+    if A is None:
+        raise ValueError(f"{name} is None: this estimator requires y to be passed, but the target y is None")
+    if _sparse.issparse(A):
+        raise TypeError(f"{name} is a sparse matrix; sparse input is not supported, pass a dense array")
+    if not isinstance(A, np.memmap):
+        A = check_array(A, accept_sparse=False, dtype="numeric", ensure_2d=False, allow_nd=True,
+                        ensure_all_finite=False, ensure_min_samples=0, input_name=name)
     if A.ndim != 2:
-        raise ValueError(f"{name} must be 2-D, got shape {A.shape}")
-    if not (np.issubdtype(A.dtype, np.number) or A.dtype == bool):
-        raise ValueError(f"{name} must be numeric, got dtype {A.dtype}")
+        raise ValueError(f"{name} must be 2-D, got shape {A.shape}: Reshape your data (one column per feature or voxel)")
+    if not (np.issubdtype(A.dtype, np.number) or A.dtype == bool) or np.issubdtype(A.dtype, np.complexfloating):
+        raise ValueError(f"{name} must be real and numeric, got dtype {A.dtype}")
+    # scikit-learn's wording (its estimator checks match it)
+    if A.shape[0] == 0:
+        raise ValueError(f"Found array with 0 sample(s) (shape={A.shape}) while a minimum of 1 is required.")
+    if A.shape[1] == 0:
+        raise ValueError(f"Found array with 0 feature(s) (shape={A.shape}) while a minimum of 1 is required.")
     return A
 
 
@@ -26,6 +57,17 @@ def _check_alphas(alphas) -> np.ndarray:
     if a.ndim != 1 or a.size == 0 or not np.all(np.isfinite(a)) or np.any(a <= 0):
         raise ValueError(f"alphas must be a non-empty 1-D sequence of finite values > 0, got {alphas!r}")
     return a
+
+
+def _check_finite(X, chunk_size, name: str = "X") -> None:
+    """Raise if ``X`` has NaN or inf, reading ``chunk_size`` columns at a time.
+
+    New data is clipped after z-scoring, which would turn an inf into a finite
+    +-bound: the check comes first.
+    """
+    for cols in _column_chunks(X.shape[1], chunk_size):
+        if not np.isfinite(np.asarray(X[:, cols])).all():
+            raise ValueError(f"{name} has non-finite values (NaN or inf) in columns {cols.start}..{cols.stop - 1}")
 
 
 def column_means(Y, batch: int = 8192) -> np.ndarray:
@@ -37,7 +79,7 @@ def column_means(Y, batch: int = 8192) -> np.ndarray:
     for cols in _voxel_batches(Y.shape[1], batch):
         block = np.asarray(Y[:, cols], dtype=np.float64)
         if not np.isfinite(block).all():
-            raise ValueError("Y has non-finite values (remove those voxels before fitting)")
+            raise ValueError("Y has non-finite values (NaN or inf; remove those voxels before fitting)")
         out[cols] = block.mean(0)
     return out
 
@@ -60,7 +102,7 @@ def new_data_factor(X_new, solver: str, X_fit, mean, scale, bound: float, chunk_
     else:
         left = zscore_features(X_new, chunk_size, mean, scale, device=device, dtype=dtype, bound=bound).features
     if not torch.isfinite(left).all():
-        raise ValueError("X has non-finite values")
+        raise ValueError("X has non-finite values (NaN or inf)")
     return left
 
 
@@ -72,11 +114,18 @@ def predict_batched(left: torch.Tensor, weights: np.ndarray, voxel_batch: int, *
     return out
 
 
-class RidgeCV:
+class RidgeCV(MultiOutputMixin, RegressorMixin, BaseEstimator):
     """Multi-voxel ridge regression with alpha chosen by K-fold cross-validation.
 
     See the module docstring for the protocol (z-scoring, folds, scoring, alpha
     selection, primal/dual forms).
+
+    A scikit-learn estimator (``clone``, ``get_params``/``set_params``,
+    ``Pipeline``, ``cross_val_predict``), multi-target only: ``Y`` is 2-D,
+    ``(n, V)``, also for one voxel (its tags say ``single_output=False``).
+    :meth:`score` keeps this package's contract, the per-voxel Pearson r
+    ``(V,)``, not scikit-learn's single R^2: give ``GridSearchCV`` or
+    ``cross_val_score`` a ``scoring`` (e.g. ``"r2"``).
 
     Parameters
     ----------
@@ -110,6 +159,9 @@ class RidgeCV:
     cv_components_ : list of int
         Per fold, how many components served all alphas (see :class:`AlphaComponents`).
     alphas_ : ndarray of shape (A,)
+    n_features_in_ : int
+    feature_names_in_ : ndarray of str
+        Only when ``X`` was a data frame with string column names.
     mean_, scale_ : ndarray of shape (p,)
         Training feature statistics (z-scoring).
     intercept_ : ndarray of shape (V,)
@@ -133,10 +185,14 @@ class RidgeCV:
 
     def fit(self, X, Y) -> "RidgeCV":
         """Fit on training features ``X`` (n, p) and responses ``Y`` (n, V); arrays or memmaps."""
+        X_in = X
         X, Y = _check_2d(X, "X"), _check_2d(Y, "Y")
         n, p = X.shape
         if Y.shape[0] != n:
             raise ValueError(f"X and Y must have the same number of rows, got {n} and {Y.shape[0]}")
+        if n < 2:
+            raise ValueError(f"n_samples={n}: cross-validation needs at least 2 samples")
+        validate_data(self, X_in, reset=True, skip_check_array=True)  # n_features_in_, feature_names_in_
         solver = resolve_solver(self.solver, n, p)
         alphas = _check_alphas(self.alphas)
         splits = kfold_splits(n, self.cv)
@@ -162,19 +218,26 @@ class RidgeCV:
         self.mean_, self.scale_ = fb.mean, fb.scale
         self.z_bound_ = float(np.sqrt(n))  # new data's z-scores are clipped here (module docstring)
         self.intercept_ = intercept(y_mean, fb.offset, weights)
-        self.solver_, self.n_features_in_, self.dtype_ = solver, p, dtype
+        self.solver_, self.dtype_ = solver, dtype
         if solver == "dual":
             self.dual_coef_, self.X_fit_ = weights, X
         else:
             self.coef_ = weights
         return self
 
+    def __sklearn_tags__(self):
+        tags = super().__sklearn_tags__()
+        tags.target_tags.required = True
+        tags.target_tags.single_output = False  # Y is (n, V), V >= 1
+        tags.target_tags.multi_output = True
+        return tags
+
     def _check_fitted_input(self, X):
         if not hasattr(self, "solver_"):
-            raise RuntimeError("this RidgeCV is not fitted yet; call fit(X, Y) first")
+            raise NotFittedError(f"this {type(self).__name__} is not fitted yet; call fit(X, Y) first")
+        X_in = X
         X = _check_2d(X, "X")
-        if X.shape[1] != self.n_features_in_:
-            raise ValueError(f"X has {X.shape[1]} features, the model was fitted with {self.n_features_in_}")
+        validate_data(self, X_in, reset=False, skip_check_array=True)  # feature count (and names) as in fit
         return X
 
     def predict(self, X) -> np.ndarray:
@@ -184,17 +247,24 @@ class RidgeCV:
 
     def _predict_without_intercept(self, X) -> np.ndarray:
         X = self._check_fitted_input(X)
+        _check_finite(X, self.chunk_size)
         device, dtype = torch.device(self.device), self.dtype_
         left = new_data_factor(X, self.solver_, getattr(self, "X_fit_", None), self.mean_, self.scale_, self.z_bound_,
                                self.chunk_size, device=device, dtype=dtype, progress=self.progress)
         weights = self.dual_coef_ if self.solver_ == "dual" else self.coef_
         return predict_batched(left, weights, self.voxel_batch or 8192, device=device, dtype=dtype)
 
-    def score(self, X, Y) -> np.ndarray:
-        """Pearson r (V,) between ``predict(X)`` and ``Y``; 0 where a column is constant, as the CV scores count it."""
-        Y = _check_2d(Y, "Y")
-        if Y.shape[0] != np.shape(X)[0]:
-            raise ValueError(f"X and Y must have the same number of rows, got {np.shape(X)[0]} and {Y.shape[0]}")
+    def score(self, X, y) -> np.ndarray:
+        """Pearson r (V,) between ``predict(X)`` and ``y`` (n_new, V); 0 where a column is constant, as the CV
+        scores count it.
+
+        Not scikit-learn's single R^2 (see the class docstring). The targets are
+        called ``y`` as scikit-learn's scorers pass them (``score(X, y=...)``).
+        """
+        X = self._check_fitted_input(X)
+        Y = _check_2d(y, "Y")
+        if Y.shape[0] != X.shape[0]:
+            raise ValueError(f"X and Y must have the same number of rows, got {X.shape[0]} and {Y.shape[0]}")
         # r ignores the intercept; in float32, adding it first would round away
         # the variation of strongly regularised predictions
         return np.nan_to_num(pearson_r(Y, self._predict_without_intercept(X)), nan=0.0)
@@ -206,7 +276,7 @@ class RidgeCV:
         ``chunk_size`` features at a time without forming ``Xz_train``.
         """
         if not hasattr(self, "solver_"):
-            raise RuntimeError("this RidgeCV is not fitted yet; call fit(X, Y) first")
+            raise NotFittedError(f"this {type(self).__name__} is not fitted yet; call fit(X, Y) first")
         voxels = np.atleast_1d(np.asarray(voxels))
         if self.solver_ == "primal":
             return self.coef_[:, voxels]

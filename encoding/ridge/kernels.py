@@ -67,7 +67,7 @@ def _zscored_columns(X, cols: slice, mean=None, scale=None, *, device="cpu", dty
     Z = block - first
     shift = Z.mean(0)
     if not torch.isfinite(shift).all():
-        raise ValueError(f"X has non-finite values in columns {cols.start}..{cols.stop - 1}")
+        raise ValueError(f"X has non-finite values (NaN or inf) in columns {cols.start}..{cols.stop - 1}")
     Z.sub_(shift)
     s = (torch.linalg.vecdot(Z, Z, dim=0) / block.shape[0]).sqrt()
     s = torch.where(s > 0, s, torch.ones_like(s))
