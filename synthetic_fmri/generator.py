@@ -17,6 +17,16 @@ Kinds of voxel (recorded in ``truth.tsv``):
 - ``nonstationary``: the image tuning does not repeat: each presentation draws the
   signal of a different, random image order, so responses do not repeat across
   presentations even though every single one is driven by the source space.
+
+Mixtures (ground truth for variance partitioning): with ``Design.mixture_share
+> 0``, that share of the non-noise voxels is driven by two spaces
+``Design.mixture_spaces = (a, b)``: ``s = (sqrt(w) s_a + sqrt(1 - w) s_b) / sd``
+with independent voxel weights in each space and ``w`` uniform in
+``Design.mixture_range``. ``w`` is space a's share of the signal variance (up
+to the sample correlation of ``s_a`` and ``s_b``: exactly when the two are
+uncorrelated over the images). ``truth.tsv`` then gains a column
+``mixture_share`` (``w``; empty for other voxels) and ``space`` reads ``a+b``.
+Without mixtures nothing changes, random draws included.
 """
 from __future__ import annotations
 
@@ -66,6 +76,10 @@ class Design:
     category_share: Mapping[str, float] = field(
         default_factory=lambda: {"OFA": 0.15, "FFA": 0.3, "EBA": 0.3, "PPA": 0.3}
     )
+    # Share of non-noise voxels driven by a known mixture of two spaces (module docstring).
+    mixture_share: float = 0.0
+    mixture_spaces: tuple[str, str] | None = None
+    mixture_range: tuple[float, float] = (0.1, 0.9)
 
 
 PRESETS: dict[str, Design] = {
@@ -193,6 +207,27 @@ def _standardise(signals: np.ndarray) -> np.ndarray:
     return (signals - signals.mean(0, keepdims=True)) / sd
 
 
+def _mix_sources(spaces: Mapping[str, SourceSpace], design: Design, kind, space, signal,
+                 rng: np.random.Generator) -> np.ndarray:
+    """Make ``design.mixture_share`` of the non-noise voxels two-space mixtures, in place; their shares ``w`` (NaN elsewhere)."""
+    pair = design.mixture_spaces
+    if pair is None or len(pair) != 2 or pair[0] == pair[1] or any(p not in spaces for p in pair):
+        raise ValueError(f"mixture_spaces must name two different spaces of {list(spaces)}, got {pair!r}")
+    lo, hi = design.mixture_range
+    if not 0 <= lo <= hi <= 1:
+        raise ValueError(f"mixture_range must lie within [0, 1], got {design.mixture_range!r}")
+    members = np.flatnonzero((kind != "noise") & (rng.random(len(kind)) < design.mixture_share))
+    w = rng.uniform(lo, hi, len(members))
+    if len(members):
+        s_a = source_signals(spaces[pair[0]], len(members), rng)
+        s_b = source_signals(spaces[pair[1]], len(members), rng)
+        signal[:, members] = _standardise(np.sqrt(w) * s_a + np.sqrt(1 - w) * s_b)
+        space[members] = f"{pair[0]}+{pair[1]}"
+    share = np.full(len(kind), np.nan)
+    share[members] = w
+    return share
+
+
 def simulate_study(
     spaces: Mapping[str, SourceSpace | np.ndarray],
     stimuli_train: np.ndarray,
@@ -251,6 +286,8 @@ def simulate_study(
         else:
             signal[:, members] = source_signals(spaces[space_name], len(members), rng)
 
+    mixture = _mix_sources(spaces, design, kind, space, signal, rng) if design.mixture_share > 0 else None
+
     responses = {}
     for split, rows, repeats in (
         ("train", slice(0, n_train), design.repeats_train),
@@ -282,6 +319,8 @@ def simulate_study(
         "snr": snr,
         "stationary": kind != "nonstationary",
     }
+    if mixture is not None:
+        truth["mixture_share"] = mixture
     mask = np.zeros(layout.volume_shape, dtype=np.uint8)
     mask[tuple(layout.ijk.T)] = 1
     return Study(
@@ -300,7 +339,8 @@ def simulate_study(
             "synthetic": True,
             "seed": seed,
             "design": {k: (list(v) if isinstance(v, tuple) else dict(v) if isinstance(v, Mapping) else v)
-                       for k, v in design.__dict__.items()},
+                       for k, v in design.__dict__.items()
+                       if design.mixture_share > 0 or not k.startswith("mixture_")},  # as before without mixtures
             "layers": layers,
         },
     )
