@@ -5,7 +5,7 @@
 """
 from __future__ import annotations
 
-__all__ = ["RidgeCV"]
+__all__ = ["BandedRidgeCV", "RidgeCV"]
 
 
 def __getattr__(name: str):
@@ -13,4 +13,8 @@ def __getattr__(name: str):
         from .ridge import RidgeCV
 
         return RidgeCV
+    if name == "BandedRidgeCV":
+        from .ridge import BandedRidgeCV
+
+        return BandedRidgeCV
     raise AttributeError(f"module 'encoding' has no attribute {name!r}")

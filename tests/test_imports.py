@@ -36,3 +36,10 @@ def test_p2v_help_and_every_subcommand_help_load_no_torch():
     n_commands, torch_loaded = err.strip().splitlines()[-1].split()
     assert int(n_commands) > 8  # the subcommands were found and each asked for its help
     assert torch_loaded == "False"
+
+
+def test_lazy_banded_export_is_the_class():
+    import encoding
+    from encoding.ridge import BandedRidgeCV
+
+    assert encoding.BandedRidgeCV is BandedRidgeCV
