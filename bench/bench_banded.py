@@ -1,9 +1,9 @@
-"""Benchmark: encoding.banded.BandedRidgeCV against himalaya's MultipleKernelRidgeCV (issue 20).
+"""Benchmark: encoding.ridge.banded.BandedRidgeCV against himalaya's MultipleKernelRidgeCV (issue 20).
 
 Both run in this one process on the same synthetic data (1260 train + 126 test
 samples, float32, three spaces), the same 5 contiguous folds, the same alpha
 grid (``default_alphas``), the same candidate space weights (``n_iter`` rows
-from :func:`encoding.banded.dirichlet_candidates`, the first equal weights,
+from :func:`encoding.ridge.banded.dirichlet_candidates`, the first equal weights,
 given to himalaya as its ``n_iter`` array) and the same score (Pearson r:
 himalaya's ``correlation_score``), with per-voxel alphas (``local_alpha``).
 
@@ -35,8 +35,9 @@ from sklearn.model_selection import KFold
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench.common import Check, cpu_model, matmul_rate, measure, mib, summary_line  # noqa: E402
-from encoding.banded import BandedRidgeCV, dirichlet_candidates  # noqa: E402
-from encoding.ridge import default_alphas, kfold_splits, pearson_r  # noqa: E402
+from encoding.ridge import BandedRidgeCV, dirichlet_candidates  # noqa: E402
+from encoding.ridge import default_alphas, kfold_splits  # noqa: E402
+from encoding.stats import pearson_r  # noqa: E402
 
 N_TRAIN, N_TEST, N_FOLDS = 1260, 126, 5
 SIZES = {

@@ -1,4 +1,4 @@
-"""encoding.banded against closed forms, scikit-learn and brute-force cross-validation."""
+"""encoding.ridge.banded against closed forms, scikit-learn and brute-force cross-validation."""
 from __future__ import annotations
 
 import numpy as np
@@ -73,7 +73,7 @@ def test_cv_scores_match_bruteforce_sklearn():
         for train, test in folds:
             for a, alpha in enumerate(alphas):  # sklearn centres on the fold's rows, as ours
                 pred = Ridge(alpha=alpha).fit(Zs[train], Y[train]).predict(Zs[test])
-                brute[c, a] += pearson_r(Y[test], pred) / len(folds)
+                brute[c, a] += np.nan_to_num(pearson_r(Y[test], pred), nan=0.0) / len(folds)  # 0 for a constant column, as cv_scores
     # r of well-conditioned float64 fits (see TOL), relative error ~1e-10: r moves by as much
     np.testing.assert_allclose(model.cv_scores_all_, brute.max(1), rtol=0, atol=TOL)
     best = model.best_candidate_

@@ -4,9 +4,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from encoding.banded import BandedRidgeCV
 from encoding.partition import product_partition, r2, set_partition
-from encoding.ridge import RidgeCV
+from encoding.ridge import BandedRidgeCV, RidgeCV
 from synthetic_fmri.generator import Design, simulate_study
 
 N_TRAIN, N_TEST = 600, 200
