@@ -37,7 +37,7 @@ from features.egomotion.losses import egomotion_loss  # noqa: E402
 from features.egomotion.mnist import load_digit_data  # noqa: E402
 from features.egomotion.networks import digit_siamese, natural_siamese, normalize_digits, normalize_rgb  # noqa: E402
 from features.egomotion.pairs import sample_digit_pairs  # noqa: E402
-from features.egomotion.train import autocast, pretrain_digits, pretrain_natural, to_memory_format  # noqa: E402
+from features.egomotion.train import Loop, autocast, pretrain_digits, pretrain_natural, to_memory_format  # noqa: E402
 
 TARGET_SHARE = 0.35  # issue 15: the digit step at >= 35% of the matmul rate in the dtype used
 
@@ -108,7 +108,7 @@ def main(argv=None) -> int:
     for label, path, native in precisions():
         n = a.iterations if native else a.emulated_iterations
         sec = timed_pretrain(lambda it: pretrain_digits(images, "egomotion", iterations=it, batch_size=a.batch,
-                                                        precision=path, progress=False), n)
+                                                        precision=path, loop=Loop(progress=False)), n)
         pairs_s = a.batch / sec
         share = per_pair * pairs_s / rates[path.dtype]
         is_fast = (path.dtype, path.channels_last) == (chosen.dtype, chosen.channels_last)
@@ -141,7 +141,7 @@ def main(argv=None) -> int:
         if not native:
             continue
         sec = timed_pretrain(lambda it: pretrain_natural(photos, a.crop, it, a.natural_batch, precision=path,
-                                                         progress=False), a.natural_iterations)
+                                                         loop=Loop(progress=False)), a.natural_iterations)
         pairs_s = a.natural_batch / sec
         print(f"  natural {label:<25} {pairs_s:8.1f} pairs/s  {nat_pair * pairs_s / 1e9:6.1f} GFLOP/s  "
               f"{100 * nat_pair * pairs_s / rates[path.dtype]:5.1f}% of the {path.dtype} matmul rate")

@@ -141,6 +141,26 @@ class Checkpoints:
     on_save: Callable[[int], None] | None = None
 
 
+@dataclass(frozen=True)
+class Loop:
+    """How :func:`train_loop` runs, for either pretraining: optimizer, learning-rate schedule, checkpoints, logging.
+
+    ``schedule(optimizer, lr, iteration, iterations)`` sets the learning rate
+    (default :func:`step_lr`); ``log_every`` iterations make one row of the
+    history (windowed means); ``progress`` shows a bar.
+    """
+
+    optimizer: str = "adam"
+    schedule: Callable | None = None
+    checkpoints: Checkpoints | None = None
+    log_every: int = 50
+    progress: bool = True
+
+    def to_config(self) -> dict:
+        """The ``pretrain.json`` entries: optimizer and schedule names."""
+        return {"optimizer": self.optimizer, "schedule": (self.schedule or step_lr).__name__}
+
+
 def _rng_state(generators, device) -> dict:
     state = {"torch": torch.get_rng_state(), "generators": [g.get_state() for g in generators]}
     if torch.device(device).type == "cuda":
@@ -162,23 +182,18 @@ def train_loop(
     iterations: int,
     lr: float,
     desc: str,
-    log_every: int = 50,
-    progress: bool = True,
-    optimizer_name: str = "adam",
-    checkpoints: Checkpoints | None = None,
+    loop: Loop = Loop(),
     generators: tuple[torch.Generator, ...] = (),
     device: str | torch.device = "cpu",
-    schedule: Callable | None = None,
 ) -> list[dict]:
-    """Minimise ``step(iteration) -> (loss, metrics)``; returns windowed means every ``log_every``.
+    """Minimise ``step(iteration) -> (loss, metrics)``; returns windowed means every ``loop.log_every``.
 
     ``generators`` are the random generators ``step`` draws from (saved with
-    the ``checkpoints``); ``schedule(optimizer, lr, iteration, iterations)``
-    sets the learning rate (default :func:`step_lr`).
+    ``loop.checkpoints``).
     """
-    schedule = schedule or step_lr
+    schedule, checkpoints, log_every = loop.schedule or step_lr, loop.checkpoints, loop.log_every
     params = [p for p in net.parameters() if p.requires_grad]
-    optimizer = make_optimizer(params, lr, optimizer_name)
+    optimizer = make_optimizer(params, lr, loop.optimizer)
     history: list[dict] = []
     window: list[dict] = []
     first, before = 0, 0.0  # iterations and seconds of the run this one continues
@@ -190,7 +205,7 @@ def train_loop(
         first, history, window, before = saved["iteration"], saved["history"], saved["window"], saved["seconds"]
     start = time.perf_counter() - before
     last_save = time.perf_counter()
-    bar = tqdm(range(first, iterations), desc=desc, disable=not progress, mininterval=2.0, initial=first,
+    bar = tqdm(range(first, iterations), desc=desc, disable=not loop.progress, mininterval=2.0, initial=first,
                total=iterations)
     net.train()
     for it in bar:
@@ -235,11 +250,7 @@ def pretrain_digits(
     device: str = "cpu",
     precision: FastPath = EXACT,
     close_fraction: float = 0.5,
-    log_every: int = 50,
-    progress: bool = True,
-    optimizer: str = "adam",
-    checkpoints: Checkpoints | None = None,
-    schedule: Callable | None = None,
+    loop: Loop = Loop(),
 ) -> PretrainResult:
     """Train the digit BCNN on pairs of ``images`` (uint8 (N, 28, 28), labels unused).
 
@@ -276,15 +287,13 @@ def pretrain_digits(
                 return contrastive_loss(fa, fb, close, margin), metrics
 
         start = time.perf_counter()
-        history = train_loop(net, step, iterations, lr, f"pretrain {name}", log_every, progress, optimizer,
-                             checkpoints, (generator,), device, schedule)
+        history = train_loop(net, step, iterations, lr, f"pretrain {name}", loop, (generator,), device)
         seconds = time.perf_counter() - start
     net = net.to(memory_format=torch.contiguous_format).eval()
     config = {
         "method": method, "margin": margin, "iterations": iterations, "batch_size": batch_size, "lr": lr,
         "seed": seed, "device": str(device), "precision": precision.to_dict(), "n_images": int(len(images)),
-        "close_fraction": close_fraction if method == "sfa" else None, "optimizer": optimizer,
-        "schedule": (schedule or step_lr).__name__,
+        "close_fraction": close_fraction if method == "sfa" else None, **loop.to_config(),
     }
     return PretrainResult(name, "digits", net, history, seconds, iterations * batch_size, config)
 
@@ -299,11 +308,7 @@ def pretrain_natural(
     device: str = "cpu",
     precision: FastPath = EXACT,
     ranges: CameraRanges = CameraRanges(),
-    log_every: int = 50,
-    progress: bool = True,
-    optimizer: str = "adam",
-    checkpoints: Checkpoints | None = None,
-    schedule: Callable | None = None,
+    loop: Loop = Loop(),
 ) -> PretrainResult:
     """Train CaffeNet conv1-conv5 + ``C256-C128-F500-D-Op`` on camera-motion pairs of ``images``.
 
@@ -328,15 +333,13 @@ def pretrain_natural(
                 return egomotion_loss(logits, labels), _accuracies(logits, labels)
 
         start = time.perf_counter()
-        history = train_loop(net, step, iterations, lr, "pretrain natural egomotion", log_every, progress, optimizer,
-                             checkpoints, (generator,), device, schedule)
+        history = train_loop(net, step, iterations, lr, "pretrain natural egomotion", loop, (generator,), device)
         seconds = time.perf_counter() - start
     net = net.to(memory_format=torch.contiguous_format).eval()
     config = {
         "method": "egomotion", "iterations": iterations, "batch_size": batch_size, "lr": lr, "seed": seed,
         "device": str(device), "precision": precision.to_dict(), "crop_size": crop_size, "n_images": int(len(images)),
-        "image_size": list(images.shape[1:3]), "ranges": ranges.to_dict(), "optimizer": optimizer,
-        "schedule": (schedule or step_lr).__name__,
+        "image_size": list(images.shape[1:3]), "ranges": ranges.to_dict(), **loop.to_config(),
     }
     return PretrainResult("egomotion", "natural", net, history, seconds, iterations * batch_size, config)
 

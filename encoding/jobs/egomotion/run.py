@@ -48,7 +48,7 @@ def run_pretrain(a) -> None:
 
 def _pretrain_digits(a) -> None:
     from features.egomotion.mnist import load_digit_data
-    from features.egomotion.train import SCHEDULES, Checkpoints, method_name, pretrain_digits
+    from features.egomotion.train import SCHEDULES, Checkpoints, Loop, method_name, pretrain_digits
 
     protocol = get_protocol(a.protocol)
     budget = get_budget(a.budget, protocol, iterations=a.iterations, batch_size=a.batch_size, lr=a.lr)
@@ -80,8 +80,8 @@ def _pretrain_digits(a) -> None:
                 say(f"{name}: resuming from {checkpoints.path.name}")
             result = pretrain_digits(
                 data.train_images, method, margin, budget.iterations, budget.batch_size, budget.lr,
-                seed=a.seed, device=a.device, precision=precision, progress=not a.quiet,
-                optimizer=protocol.optimizer, schedule=SCHEDULES[protocol.schedule], checkpoints=checkpoints,
+                seed=a.seed, device=a.device, precision=precision,
+                loop=Loop(protocol.optimizer, SCHEDULES[protocol.schedule], checkpoints, progress=not a.quiet),
             )
             with atomic_directory(folder) as part:  # a method is done when its folder is there, whole
                 torch.save(result.net.base.state_dict(), part / "bcnn.pt")

@@ -30,7 +30,7 @@ def _split_natural(budget, seed: int):
 
 def pretrain_natural_command(a) -> None:
     from features.egomotion.camera import CameraRanges
-    from features.egomotion.train import Checkpoints, pretrain_natural
+    from features.egomotion.train import Checkpoints, Loop, pretrain_natural
 
     if a.method != "egomotion":
         raise InputError("natural images support --method egomotion only (slowness baselines are for digits)")
@@ -57,8 +57,8 @@ def pretrain_natural_command(a) -> None:
             say(f"egomotion: resuming from {checkpoints.path.name}")
         result = pretrain_natural(
             train.images, budget.crop_size, budget.natural_iterations, budget.natural_batch, budget.natural_lr,
-            seed=a.seed, device=a.device, precision=precision, ranges=ranges, progress=not a.quiet,
-            checkpoints=checkpoints,
+            seed=a.seed, device=a.device, precision=precision, ranges=ranges,
+            loop=Loop(checkpoints=checkpoints, progress=not a.quiet),
         )
         _write_natural_pretraining(a, work, result, budget, train, heldout, ranges, precision)
         checkpoints.path.unlink(missing_ok=True)

@@ -1,0 +1,192 @@
+"""`p2v fit --joint` end to end on voxels driven by known two-space mixtures: columns, shares, report, figures."""
+from __future__ import annotations
+
+import json
+
+import matplotlib.image as mpimg
+import numpy as np
+import pytest
+
+from encoding.jobs.cli import main
+from encoding.study import save_study
+from encoding.tsv import read_tsv
+from features.extract import images_sha256
+from features.store import StoreWriter
+from synthetic_fmri.generator import Design, simulate_study
+
+# The study of tests/test_partition_truth.py: independent spaces, every signal voxel a mixture of both
+N_TRAIN, N_TEST = 600, 200
+SPACES = ["gabor", "conv1"]
+PER_SPACE_HEAD = ["voxel", "roi", "snr", "p_snr", "stationary", "best_space", "cv_r", "test_r", "p_value",
+                  "significant", "explained_variance"] + [f"{m}__{s}" for m in ("cv_r", "test_r") for s in SPACES]
+JOINT_COLUMNS = ["joint_test_r", "joint_r2"] + [f"unique_r2__{s}" for s in SPACES] + ["shared_r2"]
+
+
+def write_store(path, spaces: dict, images) -> None:
+    manifest = {
+        "model": "synthetic", "layers": list(spaces), "nodes": None, "weights": {"kind": "random", "seed": 0},
+        "preprocessing": {"test": "test_joint"}, "images_sha256": images_sha256([images[:N_TRAIN], images[N_TRAIN:]]),
+        "n_train": N_TRAIN, "n_test": N_TEST, "dtype": "float32", "fast": False,
+        "spaces": {k: {"shape": [v.shape[1]]} for k, v in spaces.items()},
+    }
+    writer = StoreWriter(path, manifest, batch_size=N_TRAIN + N_TEST, checkpoint_seconds=0, log=lambda *_: None)
+    for start, stop in writer.chunks():
+        window = writer.window(start, stop)
+        for k, arr in window.items():
+            arr[:] = spaces[k][start:stop]
+        del window, arr
+        writer.commit(stop)
+    writer.finish(note="synthetic features for tests/test_joint.py")
+
+
+@pytest.fixture(scope="module")
+def job(tmp_path_factory):
+    """The mixture study and its store; fits without --joint, with --joint (product) and --partition set."""
+    root = tmp_path_factory.mktemp("joint")
+    rng = np.random.default_rng(0)
+    spaces = {"gabor": rng.standard_normal((N_TRAIN + N_TEST, 60)).astype(np.float32),
+              "conv1": rng.standard_normal((N_TRAIN + N_TEST, 100)).astype(np.float32)}
+    design = Design(n_train=N_TRAIN, n_test=N_TEST, repeats_train=2, repeats_test=10, voxels_per_roi=8,
+                    share_noise=0.0, share_nonstationary=0.0, snr_range=(2.0, 3.0), gabor_share={},
+                    category_share={}, mixture_share=1.0, mixture_spaces=("gabor", "conv1"))
+    images = rng.integers(0, 255, (N_TRAIN + N_TEST, 8, 8, 3), dtype=np.uint8)
+    study = simulate_study(spaces, images[:N_TRAIN], images[N_TRAIN:], design, seed=1)
+    save_study(study, root / "S")
+    write_store(root / "F", spaces, images)
+    fit = ["fit", "--study", str(root / "S"), "--features", str(root / "F")]
+    assert main([*fit, "--out", str(root / "FIT")]) == 0
+    assert main([*fit, "--joint", "--joint-iter", "10", "--out", str(root / "JOINT")]) == 0
+    assert main([*fit, "--joint", "--joint-iter", "10", "--partition", "set", "--out", str(root / "SET")]) == 0
+    return root
+
+
+def voxels(root, name):
+    return read_tsv(root / name / "voxels.tsv")
+
+
+def as_float(column):
+    return np.array([float(v) if v not in ("", "nan") else np.nan for v in column])
+
+
+def test_the_joint_model_only_adds_columns(job):
+    """Steps 1-5 are computed as without --joint: same columns, same values; the joint columns come after."""
+    plain, joint = voxels(job, "FIT"), voxels(job, "JOINT")
+    assert set(PER_SPACE_HEAD) <= set(plain)
+    assert not set(JOINT_COLUMNS) & set(plain)
+    assert list(joint)[: len(plain)] == list(plain)
+    assert set(JOINT_COLUMNS) <= set(joint)
+    for column in plain:
+        np.testing.assert_array_equal(joint[column], plain[column], err_msg=column)
+
+
+def test_the_product_parts_sum_to_the_joint_r2_and_recover_the_true_shares(job):
+    """Shares as tests/test_partition_truth.py (same study, same tolerance and its reason there: the test set's
+    sampling correlation of independent parts, sd 0.035 on a share): mean |error| <= 0.05, every voxel <= 0.15."""
+    table = voxels(job, "JOINT")
+    truth = read_tsv(job / "S" / "truth.tsv")
+    unique = np.array([as_float(table[f"unique_r2__{s}"]) for s in SPACES])
+    joint, shared = as_float(table["joint_r2"]), as_float(table["shared_r2"])
+    fitted = np.isfinite(joint)
+    assert fitted.sum() >= 0.9 * len(joint)  # SNR 2-3, no noise voxels: nearly all pass the filter
+    np.testing.assert_allclose(unique[:, fitted].sum(0) + shared[fitted], joint[fitted], atol=2e-6)
+    assert np.abs(shared[fitted]).max() < 1e-5  # the product measure has no shared part
+    w = as_float(truth["mixture_share"])[fitted]
+    share = unique[0, fitted] / unique[:, fitted].sum(0)
+    assert np.abs(share - w).mean() <= 0.05 and np.abs(share - w).max() <= 0.15
+    # joint_test_r is the r of the joint prediction: its square cannot fall below R^2 (r^2 >= R^2 for any fit)
+    r = as_float(table["joint_test_r"])[fitted]
+    assert np.all(r ** 2 >= joint[fitted] - 1e-6)
+    meta = json.loads((job / "JOINT" / "fit.json").read_text())["joint"]
+    assert meta["spaces"] == SPACES and meta["partition"] == "product" and meta["n_iter"] == 10
+    assert meta["sub_models"] == [] and meta["n_negative"] == {
+        f"unique:{s}": int((unique[k, fitted] < 0).sum()) for k, s in enumerate(SPACES)}
+
+
+def test_the_set_partition_uses_the_same_joint_model_and_sub_models(job):
+    """--partition set: the joint R^2 is the product's (same model, same seeded weights); unique = R^2(all) -
+    R^2(all but the space), so unique + shared = joint again, and the shares are recovered as well."""
+    product, sets = voxels(job, "JOINT"), voxels(job, "SET")
+    np.testing.assert_array_equal(as_float(sets["joint_r2"]), as_float(product["joint_r2"]))
+    unique = np.array([as_float(sets[f"unique_r2__{s}"]) for s in SPACES])
+    joint, shared = as_float(sets["joint_r2"]), as_float(sets["shared_r2"])
+    fitted = np.isfinite(joint)
+    np.testing.assert_allclose(unique[:, fitted].sum(0) + shared[fitted], joint[fitted], atol=2e-6)
+    w = as_float(read_tsv(job / "S" / "truth.tsv")["mixture_share"])[fitted]
+    share = unique[0, fitted] / unique[:, fitted].sum(0)
+    assert np.abs(share - w).mean() <= 0.05 and np.abs(share - w).max() <= 0.15
+    meta = json.loads((job / "SET" / "fit.json").read_text())["joint"]
+    assert meta["partition"] == "set" and meta["sub_models"] == [["conv1"], ["gabor"]]
+
+
+def test_the_report_adds_the_partition_per_roi(job, capsys):
+    """partition.md/csv: per ROI, the bootstrap estimate of the mean unique R^2 (in %) is the plain mean of the
+    ROI's fitted voxels; the Table 9.1 files are the same as for a fit without --joint."""
+    out_plain, out_joint = job / "REPORT_PLAIN", job / "REPORT"
+    assert main(["report", "--fit", str(job / "FIT"), "--labels", "ConvNet", "--out", str(out_plain)]) == 0
+    assert main(["report", "--fit", str(job / "JOINT"), "--labels", "ConvNet", "--out", str(out_joint)]) == 0
+    assert not (out_plain / "partition.md").exists()
+    assert (out_plain / "table.md").read_text() == (out_joint / "table.md").read_text()
+    summary = json.loads((out_joint / "report.json").read_text())["partition"]
+    table = voxels(job, "JOINT")
+    roi = np.asarray(table["roi"]).astype(str)
+    for k, measure in enumerate(summary["measures"]):
+        column = {"joint": "joint_r2", "shared": "shared_r2"}.get(measure, measure.replace("unique ", "unique_r2__"))
+        values = 100 * as_float(table[column])
+        for r, name in enumerate(summary["rois"]):
+            inside = (roi == name) & np.isfinite(values)
+            # the bootstrap mean is within 4 of its own sds of the plain mean
+            assert abs(summary["mean"][k][r] - values[inside].mean()) <= 4 * summary["sd"][k][r] / np.sqrt(
+                summary["n_bootstrap"]) + 1e-9
+    assert "unique gabor" in (out_joint / "partition.md").read_text()
+    assert "product" in (out_joint / "partition.md").read_text()
+
+
+def test_the_figures_draw_each_spaces_unique_variance_and_the_space_that_adds_most(job):
+    out = job / "FIGURES"
+    assert main(["figures", "--fit", str(job / "JOINT"), "--out", str(out)]) == 0
+    summary = json.loads((out / "figures.json").read_text())["partition"]
+    assert summary["files"] == ["unique_gabor.png", "unique_conv1.png", "adds_most.png"]
+    for name in summary["files"]:
+        assert mpimg.imread(out / name).std() > 0.01  # drawn, not blank
+    table = voxels(job, "JOINT")
+    unique = np.array([as_float(table[f"unique_r2__{s}"]) for s in SPACES])
+    fitted = np.isfinite(unique).all(0)
+    best = unique[:, fitted].argmax(0)
+    adds = unique[:, fitted].max(0) > 0
+    assert summary["adds_most"] == {"gabor": int((adds & (best == 0)).sum()), "conv1": int((adds & (best == 1)).sum()),
+                                    "none": int((~adds).sum())}
+    # a voxel mostly driven by a space (true share of it > 0.7) is drawn as the space that adds most
+    w = as_float(read_tsv(job / "S" / "truth.tsv")["mixture_share"])[fitted]
+    assert np.all(best[w > 0.7] == 0) and np.all(best[w < 0.3] == 1)
+    plain = job / "FIGURES_PLAIN"
+    assert main(["figures", "--fit", str(job / "FIT"), "--out", str(plain)]) == 0
+    assert json.loads((plain / "figures.json").read_text())["partition"] is None
+    assert not (plain / "adds_most.png").exists()
+
+
+def test_joint_needs_two_spaces_and_leaves_nothing_behind(job, capsys):
+    out = job / "ONE"
+    code = main(["fit", "--study", str(job / "S"), "--features", str(job / "F"), "--spaces", "gabor", "--joint",
+                 "--out", str(out)])
+    assert code == 2 and not out.exists()
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "--joint needs at least two candidate spaces" in err
+
+
+def test_the_joint_maps_sit_on_the_mask_grid(tiny_job, tmp_path):
+    """With a mask, each partition column is also a NIfTI on the mask's grid, value for value at the voxels' ijk."""
+    import nibabel as nib
+
+    from encoding.study import load_study
+
+    out = tmp_path / "JOINT"
+    assert main(["fit", "--study", str(tiny_job.study), "--features", str(tiny_job.alexnet), "--features",
+                 str(tiny_job.gabor), "--spaces", "conv1,gabor", "--joint", "--joint-iter", "4", "--out", str(out)]) == 0
+    study = load_study(tiny_job.study)
+    ijk = tuple(np.stack([np.asarray(study.voxels[c]).astype(int) for c in "ijk"]))
+    table = voxels(tmp_path, "JOINT")
+    for column in ["joint_test_r", "joint_r2", "unique_r2__conv1", "unique_r2__gabor", "shared_r2"]:
+        image = nib.load(out / f"{column}.nii.gz")
+        assert image.shape == study.mask.shape[:3]
+        np.testing.assert_array_equal(image.affine, study.mask.affine)
+        np.testing.assert_array_equal(np.asarray(image.dataobj)[ijk], as_float(table[column]).astype(np.float32))
