@@ -15,22 +15,36 @@ neighbours), and each ROI is labelled at its voxel nearest the ROI's centroid.
 
 When the study has a mask the same maps are also written as NIfTI volumes on
 the mask's grid (:func:`encoding.nifti.write_volume`).
+
+A fit made with ``p2v fit --joint`` (columns ``unique_r2__<space>``) adds the
+variance-partition maps:
+
+* **Unique variance maps**, one per space: its unique test R^2, on a diverging
+  map over [-top, top] with the same top for every space (negative estimates
+  are drawn, blue, not clipped); grey where not fitted.
+* **Adds-most map**: per voxel, the space with the largest unique R^2, in that
+  space's colour of the layer map (:func:`layer_palette` over ``fit.json``'s
+  spaces); pale where no space adds anything (every unique R^2 <= 0).
+
+Over 400 lines: one drawing of the flatmap, and the maps drawn on it.
 """
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
 from .atomic import atomic_directory
 from .errors import InputError
-from .report import FitDirectory, load_fit
+from .report import FitDirectory, as_float, load_fit, partition_columns
 
 NOT_FITTED_GREY = (0.62, 0.62, 0.62, 1.0)
 ACCURACY_CMAP = "viridis"
 LAYER_CMAP = "turbo"
+UNIQUE_CMAP = "RdBu_r"
+NOTHING_ADDS = (0.92, 0.92, 0.92, 1.0)
 # Largest outline raster (cells per side); past it the layout is too sparse for a grid and hulls are drawn.
 _MAX_GRID = 2000
 
@@ -62,6 +76,7 @@ class FigurePaths:
     layer_svg: Path
     accuracy_nifti: Path | None
     layer_nifti: Path | None
+    partition_png: list[Path] = field(default_factory=list)  # unique_<space>.png per space, then adds_most.png
 
 
 def flatmap_data(fit: FitDirectory, x: np.ndarray, y: np.ndarray, rois: list[str] | None = None) -> FlatmapData:
@@ -281,6 +296,85 @@ def plot_layer_map(data: FlatmapData, title: str = ""):
     return fig
 
 
+# ---------------------------------------------------------------- variance partition (p2v fit --joint)
+
+
+def unique_r2(fit: FitDirectory, stationary: np.ndarray) -> tuple[list[str], np.ndarray]:
+    """The joint model's spaces and their unique R^2 (S, V), NaN where not fitted; ([], empty) without --joint."""
+    columns = [c for c in partition_columns(fit.voxels) if c.startswith("unique_r2__")]
+    if not columns:
+        return [], np.empty((0, len(stationary)))
+    return [c[len("unique_r2__"):] for c in columns], np.array([np.where(stationary, as_float(fit.voxels[c]), np.nan)
+                                                                for c in columns])
+
+
+def unique_colors(values: np.ndarray, stationary: np.ndarray, vmax: float) -> np.ndarray:
+    """RGBA per voxel: unique R^2 on :data:`UNIQUE_CMAP` over [-vmax, vmax]; grey where not fitted."""
+    return accuracy_colors((values + vmax) / 2, stationary & np.isfinite(values), vmax, cmap=UNIQUE_CMAP)
+
+
+def adds_most(unique: np.ndarray) -> np.ndarray:
+    """Per voxel, the index of the space with the largest unique R^2; -1 where not fitted or none is > 0."""
+    fitted = np.isfinite(unique).all(0)
+    best = np.argmax(np.where(fitted, unique, -np.inf), axis=0)
+    return np.where(fitted & (np.nanmax(np.where(fitted, unique, 0.0), axis=0) > 0), best, -1)
+
+
+def plot_unique_map(data: FlatmapData, values: np.ndarray, space: str, vmax: float, title: str = ""):
+    """Figure: one space's unique test R^2 per voxel (diverging colours, negatives kept); grey where not fitted."""
+    import matplotlib
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import Normalize
+
+    fig, ax = _figure(data)
+    draw_flatmap(ax, data, unique_colors(values, data.stationary, vmax))
+    bar = fig.colorbar(ScalarMappable(Normalize(-vmax, vmax), matplotlib.colormaps[UNIQUE_CMAP]), ax=ax, shrink=0.8,
+                       pad=0.01)
+    bar.set_label(f"unique test R² of {space} (grey: not fitted)")
+    ax.set_title(title or f"Unique variance: {space}")
+    return fig
+
+
+def plot_adds_most_map(data: FlatmapData, spaces: list[str], unique: np.ndarray, title: str = ""):
+    """Figure: the space with the largest unique R^2 per voxel, in the layer map's colour of that space."""
+    from matplotlib.patches import Patch
+
+    order = data.spaces if set(spaces) <= set(data.spaces) else spaces  # the layer map's colours where it can
+    palette = layer_palette(order)
+    best = adds_most(unique)
+    colors = np.tile(np.array(NOT_FITTED_GREY), (len(data.x), 1))
+    colors[data.stationary & (best < 0)] = NOTHING_ADDS
+    for k, space in enumerate(spaces):
+        colors[best == k] = palette[order.index(space)]
+    fig, ax = _figure(data)
+    draw_flatmap(ax, data, colors)
+    handles = [Patch(color=palette[order.index(s)], label=f"{s} ({int((best == k).sum())})") for k, s in enumerate(spaces)]
+    handles += [Patch(color=NOTHING_ADDS, label=f"none > 0 ({int((data.stationary & (best < 0)).sum())})"),
+                Patch(color=NOT_FITTED_GREY, label="not fitted")]
+    ax.legend(handles=handles, title="largest unique R² (voxels)", loc="center left", bbox_to_anchor=(1.01, 0.5),
+              frameon=False, fontsize=8)
+    ax.set_title(title or "The space that adds most")
+    return fig
+
+
+def _partition_figures(tmp: Path, data: FlatmapData, fit_dir: FitDirectory, name: str) -> dict | None:
+    """Write the unique-variance maps and the adds-most map (PNG, SVG); figures.json's ``partition``."""
+    spaces, unique = unique_r2(fit_dir, data.stationary)
+    if not spaces:
+        return None
+    vmax = accuracy_vmax(np.abs(unique))
+    figures = [(f"unique_{s}", plot_unique_map(data, unique[k], s, vmax, title=f"{name}: unique variance of {s}"))
+               for k, s in enumerate(spaces)]
+    figures.append(("adds_most", plot_adds_most_map(data, spaces, unique, title=f"{name}: the space that adds most")))
+    for stem, fig in figures:
+        fig.savefig(tmp / f"{stem}.png", dpi=150)
+        fig.savefig(tmp / f"{stem}.svg", dpi=150)
+    best = adds_most(unique)
+    return {"spaces": spaces, "unique_vmax": vmax, "files": [f"{stem}.png" for stem, _ in figures],
+            "adds_most": {s: int((best == k).sum()) for k, s in enumerate(spaces)}
+            | {"none": int((data.stationary & (best < 0)).sum())}}
+
+
 # ---------------------------------------------------------------- writing
 
 
@@ -296,7 +390,8 @@ def write_figures(fit: str | Path, out: str | Path, study: str | Path | None = N
         ``layer_map.{png,svg}``, ``figures.json`` and, with a mask,
         ``accuracy_map.nii.gz`` (test r, NaN where not fitted) and
         ``layer_map.nii.gz`` (1-based index into ``spaces``, 0 = not fitted); with a mask in MNI152
-        space and nilearn, ``brain_{glass,slices,surface}_{test_r,best_space}.png`` (:mod:`encoding.brain`).
+        space and nilearn, ``brain_{glass,slices,surface}_{test_r,best_space}.png`` (:mod:`encoding.brain`);
+        for a ``--joint`` fit, ``unique_<space>.{png,svg}`` per space and ``adds_most.{png,svg}``.
     study : path, optional
         Study directory for the flatmap positions (default: fit.json's ``study``).
     force : bool
@@ -349,8 +444,11 @@ def write_figures(fit: str | Path, out: str | Path, study: str | Path | None = N
         from .brain import write_brain_figures  # glass brain, slices, surface: MNI152 studies, with nilearn
 
         summary["brain"] = write_brain_figures(data, study_obj, tmp, name=name)
+        summary["partition"] = _partition_figures(tmp, data, fit_dir, name)
         (tmp / "figures.json").write_text(json.dumps(summary, indent=2) + "\n")
-    print(f"wrote {out}: accuracy_map and layer_map (.png, .svg{', .nii.gz' if nifti else ''}); "
+    partition = summary["partition"]
+    print(f"wrote {out}: accuracy_map and layer_map (.png, .svg{', .nii.gz' if nifti else ''})"
+          f"{', the variance-partition maps ' + ', '.join(partition['files']) if partition else ''}; "
           f"{summary['n_fitted']} of {summary['n_voxels']} voxels fitted, {summary['n_significant']} significant")
     return FigurePaths(
         out=out,
@@ -360,6 +458,7 @@ def write_figures(fit: str | Path, out: str | Path, study: str | Path | None = N
         layer_svg=out / "layer_map.svg",
         accuracy_nifti=out / "accuracy_map.nii.gz" if nifti else None,
         layer_nifti=out / "layer_map.nii.gz" if nifti else None,
+        partition_png=[out / f for f in partition["files"]] if partition else [],
     )
 
 

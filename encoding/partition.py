@@ -94,9 +94,14 @@ class VariancePartition:
 
     @property
     def n_negative(self) -> dict[str, int]:
-        """Voxels with a negative estimate, per part (reported, not clipped)."""
+        """Voxels with a negative estimate, per part (reported, not clipped).
+
+        The product measure's ``shared`` is zero up to rounding, so its sign is
+        not counted (``shared`` is left out of the dict).
+        """
         out = {f"unique:{s}": int((u < 0).sum()) for s, u in zip(self.spaces, self.unique)}
-        out["shared"] = int((self.shared < 0).sum())
+        if self.method != "product":
+            out["shared"] = int((self.shared < 0).sum())
         return out
 
 

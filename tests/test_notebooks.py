@@ -32,11 +32,12 @@ EXPECTED = {
             "| % explained variance | Baseline |",
             "Spearman rho(true layer, optimal layer)",
             "commonest categories in its top 6",
+            "| unique gabor | Joint |",  # the joint model's per-ROI partition
         ],
-        # stimuli, reliability, bars, three flatmaps, layer vs truth, montage
-        "png": 8,
+        # stimuli, reliability, bars, three flatmaps, layer vs truth, montage, adds-most and unique-variance maps
+        "png": 10,
         "dirs": ["study", "features_alexnet", "features_gabor", "features_categories", "fit_convnet",
-                 "fit_baseline", "report", "figures", "tuning"],
+                 "fit_baseline", "report", "figures", "tuning", "fit_joint"],
     },
     "02_real_study.ipynb": {
         "text": [

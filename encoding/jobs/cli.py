@@ -96,6 +96,9 @@ def cmd_fit(a):
         workers=a.workers,
         scheduler=a.scheduler,
         voxel_batch=a.voxel_batch,
+        joint=a.joint,
+        partition=a.partition,
+        joint_iter=a.joint_iter,
     )
 
 
@@ -230,6 +233,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--voxel-batch", metavar="N", type=int, default=None,
                    help="voxels per Dask task, and per matrix product in one process (default: the voxels spread "
                         "over the workers on Dask, all at once here); fits with the same N agree to the last bit")
+    p.add_argument("--joint", action="store_true",
+                   help="also fit one banded ridge over all candidate spaces (after the per-space fits, in this "
+                        "process also with Dask) and partition its test variance: voxels.tsv gains joint_test_r, "
+                        "joint_r2, unique_r2__<space>, shared_r2")
+    p.add_argument("--partition", default="product", choices=["product", "set"],
+                   help="with --joint: product (default; one fit, each space's share of the joint R^2, parts sum "
+                        "to it) or set (S+1 fits: R^2(all) - R^2(all but one), shared = the rest)")
+    p.add_argument("--joint-iter", metavar="N", type=int, default=20,
+                   help="with --joint: candidate space weightings of the random search (default 20)")
     _add_common(p)
     p.set_defaults(func=cmd_fit)
 

@@ -11,11 +11,17 @@ The seed's protocol, step by step:
 4. *Optimal space* — each voxel's best space by CV accuracy.
 5. *Accuracy* — Pearson r with the repeat-averaged test responses, its
    p-value, significance at p < 0.001 and explained variance r^2.
+6. *Joint model* (``--joint``, :func:`fit_joint`) — one banded ridge over all
+   candidate spaces on the same voxels, folds and alpha grid, and the variance
+   partition of its test predictions: what each space explains uniquely, and
+   what they share. It only adds columns: steps 1-5 are computed as without it.
 
 Fit directory (contract): ``voxels.tsv``, ``fit.json`` and, when the study has a
 mask, one ``<measure>.nii.gz`` per per-voxel measure of ``voxels.tsv``
 (:data:`VOLUME_COLUMNS`: ``test_r``, ``cv_r``, ``p_value``, ``significant``, ...)
 and ``best_space.nii.gz`` with ``best_space.json`` naming its codes.
+
+Over 400 lines: one command's steps, each a function ``fit_study`` names in order.
 """
 from __future__ import annotations
 
@@ -32,6 +38,7 @@ from encoding.atomic import atomic_directory
 from encoding.errors import InputError
 from encoding.info import versions
 from encoding.model import ModelFit, fit_candidate_spaces
+from encoding.partition import VariancePartition, product_partition, r2, set_partition
 from encoding.reliability import p_snr as compute_p_snr
 from encoding.reliability import snr as compute_snr
 from encoding.reliability import usable_voxels
@@ -101,8 +108,27 @@ class SpaceFits:
     seconds: float
 
 
-def check_fit_inputs(study, feature_stores, out: Path, spaces, cv: int, alphas, voxel_batch, force: bool) -> FitInputs:
+@dataclass
+class JointFit:
+    """Step 6: the joint model over ``spaces`` and its variance partition, per fitted voxel."""
+
+    spaces: list[str]
+    test_r: np.ndarray  # (n_fitted,) Pearson r of the joint prediction with the repeat-averaged test responses
+    partition: VariancePartition  # joint R^2, unique (S, n_fitted) and shared, on the test set
+    settings: dict  # fit.json's "joint"
+    seconds: float
+
+
+PARTITIONS = ("product", "set")
+
+
+def check_fit_inputs(study, feature_stores, out: Path, spaces, cv: int, alphas, voxel_batch, force: bool,
+                     joint: bool = False, joint_iter: int = 20, partition: str = "product") -> FitInputs:
     """Everything that can be checked before reading a response: InputError on the first problem."""
+    if joint and partition not in PARTITIONS:
+        raise InputError(f"--partition must be one of {', '.join(PARTITIONS)}, got {partition!r}")
+    if joint and joint_iter < 1:
+        raise InputError(f"--joint-iter must be at least 1, got {joint_iter}")
     if out.exists() and not force:
         raise InputError("already exists; pass --force to overwrite", out)
     if voxel_batch is not None and voxel_batch < 1:
@@ -119,6 +145,8 @@ def check_fit_inputs(study, feature_stores, out: Path, spaces, cv: int, alphas, 
         raise InputError(f"--cv must be between 2 and the number of training images ({study_obj.n_train}), got {cv}")
     if alphas is not None and (len(alphas) == 0 or min(alphas) <= 0):
         raise InputError("--alphas must be positive numbers")
+    if joint and len(candidates) < 2:
+        raise InputError(f"--joint needs at least two candidate spaces, got {', '.join(candidates)}")
     return FitInputs(study_obj, stores, owner, candidates)
 
 
@@ -164,8 +192,7 @@ def fit_candidates(inputs: FitInputs, fitted: np.ndarray, *, alphas, cv: int, al
                                 voxel_batch=voxel_batch, progress=None if verbose else False)
         return SpaceFits(model, "dask", voxel_batch, time.perf_counter() - start)
 
-    Y_train = np.asarray(study.responses_train[:, :, fitted], dtype=np.float32).mean(0)
-    Y_test = np.asarray(study.responses_test[:, :, fitted], dtype=np.float32).mean(0)
+    Y_train, Y_test = mean_responses(study, fitted)
 
     def loader(space):
         def load():
@@ -181,11 +208,73 @@ def fit_candidates(inputs: FitInputs, fitted: np.ndarray, *, alphas, cv: int, al
     return SpaceFits(model, "single-process", voxel_batch, time.perf_counter() - start)
 
 
+def mean_responses(study: Study, fitted: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The repeat-averaged training and test responses (n, len(fitted)) of the fitted voxels, float32."""
+    return (np.asarray(study.responses_train[:, :, fitted], dtype=np.float32).mean(0),
+            np.asarray(study.responses_test[:, :, fitted], dtype=np.float32).mean(0))
+
+
+def fit_joint(inputs: FitInputs, fitted: np.ndarray, *, n_iter: int, partition: str, alphas, cv: int, seed: int,
+              device: str, voxel_batch, verbose: bool, say) -> JointFit:
+    """Step 6: one :class:`~encoding.ridge.BandedRidgeCV` over every candidate space, and its variance partition.
+
+    The same fitted voxels, contiguous ``cv`` folds and alpha grid as the per-space fits; the candidate
+    space weights are ``n_iter`` draws seeded by ``seed``. The spaces are the stores' memory maps, read
+    chunk by chunk into one kernel each (no concatenated matrix). Always in this process, also after a
+    Dask fit. ``partition``: ``"product"`` (one fit; :func:`~encoding.partition.product_partition` of the
+    split test predictions, parts summing to the joint R^2) or ``"set"`` (the joint fit and one per space
+    left out, S + 1 in all; :func:`~encoding.partition.set_partition`). Negatives are kept and counted.
+    """
+    from encoding.ridge import BandedRidgeCV  # torch: loaded on first use, as the per-space ridge
+    from encoding.stats import pearson_r
+
+    study, spaces = inputs.study, list(inputs.candidates)
+    start = time.perf_counter()
+    Y_train, Y_test = mean_responses(study, fitted)
+    arrays = {s: inputs.owner[s].load(s) for s in spaces}  # memory maps; slicing rows keeps them on disk
+    train = {s: a[: study.n_train] for s, a in arrays.items()}
+    test = {s: a[study.n_train:] for s, a in arrays.items()}
+
+    def banded(subset):
+        model = BandedRidgeCV(n_iter=n_iter, cv=cv, alphas=alphas, random_state=seed, device=device,
+                              voxel_batch=voxel_batch, progress=None if verbose else False)
+        return model.fit({s: train[s] for s in subset}, Y_train)
+
+    say(f"  joint model over {', '.join(spaces)} (banded ridge, {n_iter} candidate weightings, {partition} partition)")
+    joint = banded(spaces)
+    split = joint.predict(test, split=True)
+    prediction = np.asarray(split, dtype=np.float64).sum(0)  # the joint prediction, summed as product_partition does
+    if partition == "product":
+        parts = product_partition(spaces, Y_test, split)
+        sub_models = []
+    else:
+        r2s = {frozenset(spaces): r2(Y_test, prediction)}
+        sub_models = []
+        for left_out in spaces:
+            subset = [s for s in spaces if s != left_out]
+            say(f"  sub-model without {left_out}: {', '.join(subset)}")
+            r2s[frozenset(subset)] = r2(Y_test, banded(subset).predict({s: test[s] for s in subset}))
+            sub_models.append(subset)
+        parts = set_partition(spaces, r2s)
+    largest = joint.weights_.argmax(0)
+    settings = {
+        "spaces": spaces, "partition": partition, "n_iter": n_iter, "random_state": seed, "cv": cv,
+        "engine": "single-process", "sub_models": sub_models,
+        "weights": {s: {"mean": float(joint.weights_[i].mean()), "median": float(np.median(joint.weights_[i])),
+                        "n_largest": int((largest == i).sum())} for i, s in enumerate(spaces)},
+        "best_alphas": _jsonable(joint.best_alphas_),
+        "cv_r_mean": float(np.mean(joint.cv_scores_)),
+        "n_negative": parts.n_negative,
+    }
+    return JointFit(spaces, pearson_r(prediction, Y_test), parts, settings, time.perf_counter() - start)
+
+
 def fit_metadata(inputs: FitInputs, filt: Stationarity, fits: SpaceFits, *, alphas, cv: int, alpha_per_voxel: bool,
-                 p_snr_threshold: float, p_threshold: float, seed: int, device: str) -> dict:
-    """``fit.json``: what was fitted, how, with which versions and how long it took."""
+                 p_snr_threshold: float, p_threshold: float, seed: int, device: str,
+                 joint: JointFit | None = None) -> dict:
+    """``fit.json``: what was fitted, how, with which versions and how long it took (and the joint model's settings)."""
     study, model = inputs.study, fits.model
-    return {
+    meta = {
         "study": str(Path(study.path).resolve()),
         "study_name": study.name,
         "subject": study.subject,
@@ -213,12 +302,16 @@ def fit_metadata(inputs: FitInputs, filt: Stationarity, fits: SpaceFits, *, alph
         "timings": {"fit_s": round(fits.seconds, 3), "total_s": None,
                     "per_space_s": {s: round(t, 3) for s, t in model.timings.items()}},
     }
+    if joint is not None:
+        meta["joint"] = joint.settings
+        meta["timings"]["joint_s"] = round(joint.seconds, 3)
+    return meta
 
 
 #: Per-voxel measures of ``voxels.tsv`` written as ``<column>.nii.gz`` when the study has a mask
 #: (NaN where a voxel has no value: not fitted, or not usable), beside ``best_space.nii.gz``.
 VOLUME_COLUMNS = ("test_r", "cv_r", "p_value", "significant", "explained_variance", "snr", "p_snr", "noise_ceiling",
-                  "joint_test_r", "shared_r2")
+                  "joint_test_r", "joint_r2", "shared_r2")
 VOLUME_PREFIXES = ("unique_r2__",)
 
 
@@ -284,6 +377,9 @@ def fit_study(
     workers: int | None = None,
     scheduler: str | None = None,
     voxel_batch: int | None = None,
+    joint: bool = False,
+    partition: str = "product",
+    joint_iter: int = 20,
 ) -> Path:
     """Run the protocol and write the fit directory ``out``; return its path.
 
@@ -292,21 +388,28 @@ def fit_study(
     LocalCluster of that many processes) is given (:mod:`encoding.jobs.distributed`);
     the fit directory is the same, to the last bit with the same ``voxel_batch``
     (voxels per task on Dask, per matrix product here; see :class:`RidgeCV`).
-    Nothing in the protocol is random: ``seed`` is recorded only.
+    Nothing in steps 1-5 is random: ``seed`` is recorded, and seeds the joint model's
+    candidate weights. ``joint`` adds step 6 (:func:`fit_joint`: ``partition`` "product"
+    or "set", ``joint_iter`` candidate weightings), in this process also after a Dask fit.
     """
     t0 = time.perf_counter()
     say = print if verbose else (lambda *a, **k: None)
     out = Path(out)
-    inputs = check_fit_inputs(study, feature_stores, out, spaces, cv, alphas, voxel_batch, force)
+    inputs = check_fit_inputs(study, feature_stores, out, spaces, cv, alphas, voxel_batch, force, joint, joint_iter,
+                              partition)
     filt = stationarity_filter(inputs.study, p_snr_threshold, say)
     say(f"{inputs.study.name}: {inputs.study.n_voxels} voxels, {len(filt.fitted)} pass the stationarity filter "
         f"(p_SNR < {p_snr_threshold:g}); candidate spaces: {', '.join(inputs.candidates)}")
     fits = fit_candidates(inputs, filt.fitted, alphas=alphas, cv=cv, alpha_per_voxel=alpha_per_voxel,
                           p_threshold=p_threshold, device=device, voxel_batch=voxel_batch, client=client,
                           workers=workers, scheduler=scheduler, verbose=verbose, say=say)
-    table = voxel_table(inputs.study, fits.model, filt.fitted, filt.snr, filt.p_snr, filt.stationary, filt.note)
+    joint_fit = fit_joint(inputs, filt.fitted, n_iter=joint_iter, partition=partition, alphas=alphas, cv=cv, seed=seed,
+                          device=device, voxel_batch=voxel_batch, verbose=verbose, say=say) if joint else None
+    table = voxel_table(inputs.study, fits.model, filt.fitted, filt.snr, filt.p_snr, filt.stationary, filt.note,
+                        joint_fit)
     meta = fit_metadata(inputs, filt, fits, alphas=alphas, cv=cv, alpha_per_voxel=alpha_per_voxel,
-                        p_snr_threshold=p_snr_threshold, p_threshold=p_threshold, seed=seed, device=device)
+                        p_snr_threshold=p_snr_threshold, p_threshold=p_threshold, seed=seed, device=device,
+                        joint=joint_fit)
     write_fit_directory(out, inputs.study, table, fits.model, meta, t0, force)
     n_significant = int(fits.model.significant.sum())
     say(f"wrote {out}: {n_significant} of {len(filt.fitted)} fitted voxels significant "
@@ -314,8 +417,9 @@ def fit_study(
     return out
 
 
-def voxel_table(study: Study, model: ModelFit, fitted: np.ndarray, snr, p_snr, stationary, note) -> dict:
-    """The rows of voxels.tsv: every voxel, fit columns empty where not fitted."""
+def voxel_table(study: Study, model: ModelFit, fitted: np.ndarray, snr, p_snr, stationary, note,
+                joint: JointFit | None = None) -> dict:
+    """The rows of voxels.tsv: every voxel, fit columns empty where not fitted; the joint columns with ``joint``."""
     n = study.n_voxels
 
     def spread(values, fill=np.nan, dtype=float):
@@ -346,6 +450,12 @@ def voxel_table(study: Study, model: ModelFit, fitted: np.ndarray, snr, p_snr, s
         alpha[chosen] = np.broadcast_to(np.asarray(model.per_space[s].alpha, dtype=float), chosen.shape)[chosen]
     table["alpha"] = spread(alpha)  # ridge penalty of the best space, for refits (tuning)
     table["note"] = note
+    if joint is not None:  # after every column of a fit without it: readers by position are not moved
+        table["joint_test_r"] = spread(joint.test_r)
+        table["joint_r2"] = spread(joint.partition.joint)
+        for s, unique in zip(joint.spaces, joint.partition.unique):
+            table[f"unique_r2__{s}"] = spread(unique)
+        table["shared_r2"] = spread(joint.partition.shared)
     return table
 
 
