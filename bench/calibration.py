@@ -24,7 +24,18 @@ per presentation (the synthetic generator's non-stationary voxels), the
 reshuffles overlap by chance (~ 1/sqrt(images)). Both are repeatable signal
 in the sample, and p_SNR finds it in more voxels than alpha as snr grows.
 
-Run: ``python bench/calibration.py`` (about a minute at the default size).
+The stationarity filter's choices (``p2v fit --p-snr-from all|train|test``)
+are checked at the seed's design (1260 training images x 2, 126 test images x
+12) on pure noise whose test session sits on its own baseline (a per-voxel
+offset, sd ``--session-offset``): the pass rate at p_SNR < 0.001 of each
+choice, then the test-r false-positive rate of a ridge fit among the voxels
+each choice *selects* (at a looser p_SNR < ``--select-alpha``, so enough noise
+voxels are selected to measure a rate): selecting on repeatability must not
+make chance correlations look significant. Two INFO lines give the pass rate
+of the generator's non-stationary voxels and of the uncentred pooled ANOVA
+(fooled by the session offset).
+
+Run: ``python bench/calibration.py`` (about two minutes at the default size).
 """
 from __future__ import annotations
 
@@ -38,7 +49,7 @@ import scipy.stats
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from encoding import reliability, stats  # noqa: E402
+from encoding import RidgeCV, reliability, stats  # noqa: E402
 
 
 def share_line(name: str, p: np.ndarray, alpha: float) -> bool:
@@ -93,6 +104,52 @@ def study_lines(label, responses, prediction, args, alpha) -> list[bool]:
     ]
 
 
+def filter_lines(rng, args, alpha) -> list[bool]:
+    """p_SNR from all / train / test presentations on pure noise at the seed's design, and test r after selection."""
+    sources = reliability.P_SNR_SOURCES
+    block = 2000
+    p = {s: [] for s in sources}
+    p_uncentred, p_test_r, p_reshuffled = [], [], {s: [] for s in sources}
+    features = rng.standard_normal((args.filter_train + args.filter_test, 64)).astype(np.float32)
+    for start in range(0, args.filter_voxels, block):
+        v = min(block, args.filter_voxels - start)
+        train = rng.standard_normal((2, args.filter_train, v), dtype=np.float32)
+        offset = args.session_offset * rng.standard_normal(v).astype(np.float32)
+        test = rng.standard_normal((args.filter_repeats, args.filter_test, v), dtype=np.float32) + offset
+        for s in sources:
+            p[s].append(reliability.p_snr_from(train, test, s))
+        p_uncentred.append(reliability.p_snr_pooled([train, test], centre_splits=False))
+        # The pipeline's prediction: ridge (alpha by CV) from unrelated image features to the training mean.
+        ridge = RidgeCV().fit(features[:args.filter_train], train.mean(axis=0))
+        r = stats.pearson_r(ridge.predict(features[args.filter_train:]), test.mean(axis=0))
+        p_test_r.append(stats.correlation_p_value(r, args.filter_test))
+        if start == 0:
+            # the generator's non-stationary voxels: one tuning (snr 1) reshuffled over images at every presentation
+            for split in (train, test):
+                tuning = rng.standard_normal(split.shape[1:], dtype=np.float32)
+                for k in range(split.shape[0]):
+                    split[k] += tuning[rng.permutation(split.shape[1])]
+            for s in sources:
+                p_reshuffled[s].append(reliability.p_snr_from(train, test, s))
+    p = {s: np.concatenate(v) for s, v in p.items()}
+    p_test_r = np.concatenate(p_test_r)
+    design = f"{args.filter_train}x2 + {args.filter_test}x{args.filter_repeats}"
+    lines = [share_line(f"noise ({design}, session offset): p_SNR from {s}", p[s], alpha) for s in sources]
+    lines.append(share_line("noise: test r analytic, all voxels", p_test_r, 0.05))
+    for s in sources:
+        chosen = p[s] < args.select_alpha
+        lines.append(share_line(f"noise: test r, {int(chosen.sum())} selected by {s} p_SNR<{args.select_alpha:g}",
+                                p_test_r[chosen], 0.05))
+    share = np.mean(np.concatenate(p_uncentred) < alpha)
+    print(f"{'INFO uncentred pooled ANOVA (split means kept) on the same noise':<64s} share={share:.5f}  "
+          f"ratio={share / alpha:7.2f}  (the session offset is read as image-locked signal)")
+    for s in sources:
+        share = np.mean(np.concatenate(p_reshuffled[s]) < alpha)
+        print(f"{'INFO generator non-stationary voxels (snr 1): p_SNR from ' + s:<64s} share={share:.5f}  "
+              f"ratio={share / alpha:5.2f}  ({len(p_reshuffled[s][0])} voxels)")
+    return lines
+
+
 def coverage_line(rng, args) -> bool:
     """Percentile-interval coverage of the mean of an ROI's voxel values (gamma population)."""
     shape, scale = 2.0, 0.05  # skewed and positive, like per-voxel explained variance
@@ -126,6 +183,13 @@ def main(argv=None) -> int:
     parser.add_argument("--roi-voxels", type=int, default=100)
     parser.add_argument("--n-bootstrap", type=int, default=1000)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--filter-voxels", type=int, default=20000, help="noise voxels for the p_SNR source checks")
+    parser.add_argument("--filter-train", type=int, default=1260, help="training images (x 2) of those checks")
+    parser.add_argument("--filter-test", type=int, default=126, help="test images of those checks")
+    parser.add_argument("--filter-repeats", type=int, default=12, help="test presentations of those checks")
+    parser.add_argument("--session-offset", type=float, default=1.0, help="sd of the test session's baseline shift")
+    parser.add_argument("--select-alpha", type=float, default=0.05,
+                        help="p_SNR cutoff that selects noise voxels for the test-r check")
     args = parser.parse_args(argv)
     if args.features < args.repeats:
         parser.error("--features must be at least --repeats (one orthonormal weight vector per repeat)")
@@ -161,6 +225,7 @@ def main(argv=None) -> int:
           f"share={np.mean(p < args.alpha):.5f}  ratio={np.mean(p < args.alpha) / args.alpha:5.2f}  "
           f"(99% interval of an exact null [{lo / p.size:.5f}, {hi / p.size:.5f}])")
 
+    results += filter_lines(rng, args, args.alpha)
     results.append(coverage_line(rng, args))
     print(f"calibration: {sum(results)}/{len(results)} PASS in {time.perf_counter() - start:.1f} s")
     return 0 if all(results) else 1

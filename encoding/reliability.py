@@ -358,6 +358,107 @@ def _p_snr_kernel(method: str, n_obs: int, n_permutations: int, seed: int) -> Ca
     raise InputError(f"p_snr method must be 'anova' or 'permutation', got {method!r}")
 
 
+def p_snr_pooled(splits, centre_splits: bool = True, chunk_size: int | None = None) -> np.ndarray:
+    """p_SNR from every presentation of several sets of images (train and test).
+
+    One one-way ANOVA whose groups are all the images of all ``splits``, each
+    image a group of its repeats; the splits may have different numbers of
+    repeats (the seed's 2 for training images, 12 for test images), so groups
+    are of unequal size. This uses all the evidence for repeatability: at the
+    seed's design the test set's 12 presentations carry most of it, and the
+    ANOVA on the 2 training presentations alone misses many weak voxels.
+
+    With ``centre_splits`` (the default) each split's grand mean is removed
+    first and the between-image degrees of freedom are ``N_total - K`` for K
+    splits: F then compares images *within* their split, so a voxel whose
+    baseline differs between the sessions that showed the splits (scanner
+    drift, a different run's offset) is not mistaken for an image-locked one.
+    Without it, F is exactly ``scipy.stats.f_oneway`` over all image groups.
+
+    What it cannot see, by design: a voxel whose tuning is stable within each
+    session but different between them repeats within both, and passes (as it
+    does the ANOVA on either split); its test r then tells. Tuning that changes
+    between presentations (the generator's non-stationary voxels) does not
+    repeat anywhere and is rejected.
+
+    Parameters
+    ----------
+    splits : sequence of arrays (R_k, N_k, V)
+        The same V voxels in every split (a memory map is fine).
+    centre_splits : bool
+        Remove each split's mean and its degree of freedom (see above).
+    chunk_size : int, optional
+        Voxels converted to float64 at a time.
+
+    Returns
+    -------
+    p : float64 array (V,)
+        NaN for voxels unusable in any split (see :func:`usable_voxels`); 0
+        without within-image variance but with between-image variance.
+    """
+    splits = list(splits)
+    if not splits:
+        raise InputError("p_snr_pooled needs at least one split of responses")
+    shapes = [_check_responses(x) for x in splits]
+    n_voxels = shapes[0][2]
+    if any(v != n_voxels for _, _, v in shapes):
+        raise InputError(f"splits hold different numbers of voxels: {[v for _, _, v in shapes]}")
+    n_images = sum(n for _, n, _ in shapes)
+    df_between = n_images - (len(splits) if centre_splits else 1)
+    df_within = sum(n * (r - 1) for r, n, _ in shapes)
+    if df_between < 1:
+        raise InputError("p_snr_pooled needs at least 2 images in some split")
+    width = max(1, DEFAULT_BLOCK_BYTES // (8 * max(r * n for r, n, _ in shapes)))
+    blocks = _voxel_blocks(1, 1, n_voxels, chunk_size or width)
+    p = np.full(n_voxels, np.nan)
+    for sl in blocks:
+        v = sl.stop - sl.start
+        ok = np.ones(v, dtype=bool)
+        ss_within, ss_between = np.zeros(v), np.zeros(v)
+        weight, weighted_mean, split_terms = 0, np.zeros(v), []
+        for x_split, (r, n, _) in zip(splits, shapes):
+            x = np.asarray(x_split[:, :, sl], dtype=np.float64)
+            ok &= _usable(x)
+            m = x.mean(axis=0)
+            d = x - m
+            ss_within += np.einsum("rnv,rnv->v", d, d)
+            mu = m.mean(axis=0)
+            m -= mu
+            ss_between += r * np.einsum("nv,nv->v", m, m)
+            split_terms.append((r * n, mu))
+            weight += r * n
+            weighted_mean += r * n * mu
+        if not centre_splits:
+            # the split means' spread about the grand mean is between-image variance too
+            grand = weighted_mean / weight
+            for w, mu in split_terms:
+                ss_between += w * np.square(mu - grand)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            f = (ss_between / df_between) / (ss_within / df_within)
+        p[sl][ok] = special.fdtrc(df_between, df_within, f[ok])
+    return p
+
+
+P_SNR_SOURCES = ("all", "train", "test")
+
+
+def p_snr_from(responses_train, responses_test, source: str = "all",
+               chunk_size: int | None = None) -> np.ndarray:
+    """p_SNR of each voxel from the presentations ``source`` names.
+
+    ``"all"``: :func:`p_snr_pooled` over the training and test presentations
+    (split means removed); ``"train"`` / ``"test"``: :func:`p_snr` (the ANOVA
+    on one split's repeats; the seed's filter is ``"train"``).
+    """
+    if source == "all":
+        return p_snr_pooled([responses_train, responses_test], chunk_size=chunk_size)
+    if source == "train":
+        return p_snr(responses_train, chunk_size=chunk_size)
+    if source == "test":
+        return p_snr(responses_test, chunk_size=chunk_size)
+    raise InputError(f"p_snr source must be one of {', '.join(P_SNR_SOURCES)}, got {source!r}")
+
+
 def explainable_variance(responses, bias_correction: bool = True, zscore: bool = True,
                          chunk_size: int | None = None) -> np.ndarray:
     """Explainable variance of a single presentation (the noise ceiling on r^2).

@@ -143,6 +143,31 @@ def test_spaces_restricts_candidates(tiny_job, tmp_path):
     np.testing.assert_array_equal(t["cv_r__fc7"], clean["cv_r__fc7"])
 
 
+def test_p_snr_from_chooses_the_presentations(tiny_job, tmp_path):
+    from encoding import reliability as rel
+    from encoding.study import load_study
+
+    study = load_study(tiny_job.study)
+    assert json.loads((tiny_job.fit_convnet / "fit.json").read_text())["p_snr_from"] == "all"
+    default = read_tsv(tiny_job.fit_convnet / "voxels.tsv")
+    # The same function on copies laid out differently (the fit takes the usable voxels' columns), so einsum's
+    # summation order differs: F errs by ~ n_obs ulps (1200 x 1e-16 here, well-conditioned noise-scale data)
+    # and p by that times F pdf(F) / sf(F), a few hundred at p ~ 1e-130: 1e-9 bounds it with room.
+    rtol = 1e-9
+    np.testing.assert_allclose(default["p_snr"], rel.p_snr_pooled([study.responses_train, study.responses_test]),
+                               rtol=rtol, atol=0)
+    out = tmp_path / "FIT_train"
+    assert main(["fit", "--study", str(tiny_job.study), "--features", str(tiny_job.categories),
+                 "--p-snr-from", "train", "--out", str(out)]) == 0
+    assert json.loads((out / "fit.json").read_text())["p_snr_from"] == "train"
+    t = read_tsv(out / "voxels.tsv")
+    np.testing.assert_allclose(t["p_snr"], rel.p_snr(study.responses_train), rtol=rtol, atol=0)
+    assert (_flag(t["stationary"]) == (t["p_snr"] < 1e-3)).all()
+    with pytest.raises(SystemExit):
+        main(["fit", "--study", str(tiny_job.study), "--features", str(tiny_job.categories),
+              "--p-snr-from", "both", "--out", str(tmp_path / "bad")])
+
+
 def test_fit_is_deterministic(tiny_job, tmp_path):
     out = tmp_path / "again"
     assert main(["fit", "--study", str(tiny_job.study), "--features", str(tiny_job.gabor),

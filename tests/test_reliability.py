@@ -193,6 +193,85 @@ def test_p_snr_calibrated_on_pure_noise():
     assert lo <= np.sum(p_perm < 0.05) <= hi
 
 
+def _pooled_groups(splits, v):
+    return [x[:, n, v].astype(np.float64) for x in splits for n in range(x.shape[1])]
+
+
+def _pooled_rtol(splits, f, d1, d2):
+    """Bound on the difference of two float64 p-values of the pooled ANOVA (as anova_rtol, unequal groups).
+
+    Each mean square is a centred sum of squares of n_obs terms: <= 2 gamma(n_obs + R) c + 4 ulps relative,
+    c = (sum of squares) / (centred sum of squares); p moves by F pdf(F) / sf(F) times F's relative error.
+    """
+    x_all = np.concatenate([x.reshape(-1, x.shape[2]) for x in splits]).astype(np.float64)
+    n_obs, r_max = x_all.shape[0], max(x.shape[0] for x in splits)
+    means = np.concatenate([np.repeat(x.mean(axis=0), x.shape[0], axis=0).reshape(-1, x.shape[2])
+                            for x in splits])
+    ss_w = ((x_all - means) ** 2).sum(0)
+    ss_b = ((means - means.mean(0)) ** 2).sum(0)
+    eps = 2 * gamma64(n_obs + r_max) * (x_all ** 2).sum(0) * (1 / ss_w + 1 / ss_b) + 8 * ULP
+    cond = f * np.exp(scipy.stats.f.logpdf(f, d1, d2) - scipy.stats.f.logsf(f, d1, d2))
+    return float(np.max(2 * cond * eps)) + 2 * SPECIAL
+
+
+def test_p_snr_pooled_matches_f_oneway_with_unequal_groups():
+    # 9 training images x 2 repeats and 5 test images x 6 (the seed's shape of design, smaller), some signal
+    # so p spans several decades; the test split sits on another baseline.
+    rng = np.random.default_rng(5)
+    snr = np.array([0.0, 0.3, 0.8, 1.5])
+    train = snr * rng.standard_normal((9, 4)) + rng.standard_normal((2, 9, 4))
+    test = snr * rng.standard_normal((5, 4)) + rng.standard_normal((6, 5, 4)) + 2.0
+    splits = [train, test]
+    n_groups, df_w = 14, 9 * 1 + 5 * 5
+    expected = np.array([scipy.stats.f_oneway(*_pooled_groups(splits, v)) for v in range(4)])
+    got = rel.p_snr_pooled(splits, centre_splits=False)
+    np.testing.assert_allclose(got, expected[:, 1], rtol=_pooled_rtol(splits, expected[:, 0], n_groups - 1, df_w))
+    # Centred: f_oneway on each split minus its own grand mean has the same sums of squares, but the two
+    # estimated split means cost one more between-image degree of freedom: F scales by (14 - 1) / (14 - 2).
+    centred = [x - x.mean(axis=(0, 1)) for x in splits]
+    f_c = np.array([scipy.stats.f_oneway(*_pooled_groups(centred, v)).statistic for v in range(4)])
+    f_c *= (n_groups - 1) / (n_groups - 2)
+    expected_c = scipy.stats.f.sf(f_c, n_groups - 2, df_w)
+    got_c = rel.p_snr_pooled(splits)
+    np.testing.assert_allclose(got_c, expected_c, rtol=_pooled_rtol(centred, f_c, n_groups - 2, df_w))
+    # The offset of the test split is between-image variance only to the uncentred test.
+    assert got[0] < 1e-3 < got_c[0]
+    # One split is the ordinary ANOVA; chunking changes only the summation order (einsum's vector width).
+    np.testing.assert_allclose(rel.p_snr_pooled([train]), rel.p_snr(train), rtol=anova_rtol(train), atol=0)
+    np.testing.assert_allclose(rel.p_snr_pooled(splits, chunk_size=1), got_c,
+                               rtol=_pooled_rtol(centred, f_c, n_groups - 2, df_w), atol=0)
+
+
+def test_p_snr_pooled_calibrated_with_a_session_offset():
+    # Pure noise, 40 x 2 and 10 x 6, each voxel's test session on its own baseline (sd 1): the centred
+    # pooled ANOVA is an exact F test, so the count at p < 0.001 lies in the binomial 99% interval.
+    rng = np.random.default_rng(11)
+    n_voxels = 20000
+    train = rng.standard_normal((2, 40, n_voxels)).astype(np.float32)
+    test = (rng.standard_normal((6, 10, n_voxels)) + rng.standard_normal(n_voxels)).astype(np.float32)
+    lo, hi = binomial_99(n_voxels)
+    assert lo <= np.sum(rel.p_snr_pooled([train, test]) < 1e-3) <= hi
+    for source in rel.P_SNR_SOURCES:
+        assert lo <= np.sum(rel.p_snr_from(train, test, source) < 1e-3) <= hi, source
+    # Without the centring the offsets look like image-locked responses: (80 * 60 / 140) d^2 ~ 34 d^2 of
+    # between-image sum of squares on 49 df pushes p < 0.001 once |d| > ~1.2, a fifth of the voxels;
+    # a hundred times alpha is far outside any sampling error of 20000 voxels.
+    assert np.mean(rel.p_snr_pooled([train, test], centre_splits=False) < 1e-3) > 100 * 1e-3
+
+
+def test_p_snr_pooled_nan_for_unusable_and_bad_input():
+    rng = np.random.default_rng(2)
+    train, test = rng.standard_normal((2, 6, 3)), rng.standard_normal((4, 3, 3))
+    train[0, 0, 1] = np.nan
+    test[:, :, 2] = 1.0  # constant in one split
+    p = rel.p_snr_pooled([train, test])
+    assert np.isfinite(p[0]) and np.isnan(p[1:]).all()
+    with pytest.raises(InputError):
+        rel.p_snr_pooled([train, test[:, :, :2]])
+    with pytest.raises(InputError):
+        rel.p_snr_from(train, test, "both")
+
+
 # ---------------------------------------------------------------- SNR and noise ceiling
 
 

@@ -4,8 +4,11 @@ The seed's protocol, step by step:
 
 1. *Usable voxels* — voxels with NaN/Inf or constant responses are excluded
    (counted in a warning, marked in ``voxels.tsv``), so they never touch the fit.
-2. *Stationarity filter* — SNR and p_SNR from the repeated training
-   presentations; only voxels with p_SNR < 0.001 are fitted.
+2. *Stationarity filter* — SNR from the repeated training presentations,
+   p_SNR (by default) from every presentation of every image, train and test
+   (``p_snr_from``: ``all``, ``train`` as the seed, or ``test``; see
+   :func:`encoding.reliability.p_snr_from`); only voxels with p_SNR < 0.001
+   are fitted.
 3. *Per-space ridge* — for each candidate space, ridge on the repeat-averaged
    training responses, alpha by 5-fold CV (one per space, or per voxel).
 4. *Optimal space* — each voxel's best space by CV accuracy.
@@ -39,7 +42,8 @@ from encoding.errors import InputError
 from encoding.info import versions
 from encoding.model import ModelFit, fit_candidate_spaces
 from encoding.partition import VariancePartition, product_partition, r2, set_partition
-from encoding.reliability import p_snr as compute_p_snr
+from encoding.reliability import P_SNR_SOURCES
+from encoding.reliability import p_snr_from as compute_p_snr_from
 from encoding.reliability import snr as compute_snr
 from encoding.reliability import usable_voxels
 from encoding.study import Study, load_study
@@ -123,7 +127,8 @@ PARTITIONS = ("product", "set")
 
 
 def check_fit_inputs(study, feature_stores, out: Path, spaces, cv: int, alphas, voxel_batch, force: bool,
-                     joint: bool = False, joint_iter: int = 20, partition: str = "product") -> FitInputs:
+                     joint: bool = False, joint_iter: int = 20, partition: str = "product",
+                     p_snr_from: str = "all") -> FitInputs:
     """Everything that can be checked before reading a response: InputError on the first problem."""
     if joint and partition not in PARTITIONS:
         raise InputError(f"--partition must be one of {', '.join(PARTITIONS)}, got {partition!r}")
@@ -131,6 +136,8 @@ def check_fit_inputs(study, feature_stores, out: Path, spaces, cv: int, alphas, 
         raise InputError(f"--joint-iter must be at least 1, got {joint_iter}")
     if out.exists() and not force:
         raise InputError("already exists; pass --force to overwrite", out)
+    if p_snr_from not in P_SNR_SOURCES:
+        raise InputError(f"--p-snr-from must be one of {', '.join(P_SNR_SOURCES)}, got {p_snr_from!r}")
     if voxel_batch is not None and voxel_batch < 1:
         raise InputError(f"--voxel-batch must be at least 1, got {voxel_batch}")
     study_obj = load_study(study)
@@ -150,8 +157,8 @@ def check_fit_inputs(study, feature_stores, out: Path, spaces, cv: int, alphas, 
     return FitInputs(study_obj, stores, owner, candidates)
 
 
-def stationarity_filter(study: Study, p_snr_threshold: float, say) -> Stationarity:
-    """Steps 1-2: exclude unusable voxels, then keep those whose training responses repeat (p_SNR)."""
+def stationarity_filter(study: Study, p_snr_threshold: float, say, p_snr_from: str = "all") -> Stationarity:
+    """Steps 1-2: exclude unusable voxels, then keep those whose responses repeat (p_SNR from ``p_snr_from``)."""
     R_train, R_test = study.responses_train, study.responses_test
     usable = usable_voxels(R_train) & usable_voxels(R_test)
     n_bad = int((~usable).sum())
@@ -167,7 +174,8 @@ def stationarity_filter(study: Study, p_snr_threshold: float, say) -> Stationari
     snr = np.full(study.n_voxels, np.nan)
     p_snr = np.full(study.n_voxels, np.nan)
     snr[idx_usable] = compute_snr(np.asarray(R_train[:, :, idx_usable]))
-    p_snr[idx_usable] = compute_p_snr(np.asarray(R_train[:, :, idx_usable]))
+    p_snr[idx_usable] = compute_p_snr_from(np.asarray(R_train[:, :, idx_usable]), np.asarray(R_test[:, :, idx_usable]),
+                                           p_snr_from)
     stationary = usable & (p_snr < p_snr_threshold)
     fitted = np.flatnonzero(stationary)
     if len(fitted) == 0:
@@ -271,7 +279,7 @@ def fit_joint(inputs: FitInputs, fitted: np.ndarray, *, n_iter: int, partition: 
 
 def fit_metadata(inputs: FitInputs, filt: Stationarity, fits: SpaceFits, *, alphas, cv: int, alpha_per_voxel: bool,
                  p_snr_threshold: float, p_threshold: float, seed: int, device: str,
-                 joint: JointFit | None = None) -> dict:
+                 joint: JointFit | None = None, p_snr_from: str = "all") -> dict:
     """``fit.json``: what was fitted, how, with which versions and how long it took (and the joint model's settings)."""
     study, model = inputs.study, fits.model
     meta = {
@@ -289,6 +297,7 @@ def fit_metadata(inputs: FitInputs, filt: Stationarity, fits: SpaceFits, *, alph
         "solver": {s: f.solver for s, f in model.per_space.items()},
         "cv": cv,
         "thresholds": {"p_snr": p_snr_threshold, "p": p_threshold},
+        "p_snr_from": p_snr_from,
         "n_train": study.n_train,
         "n_test": study.n_test,
         "n_voxels": study.n_voxels,
@@ -369,6 +378,7 @@ def fit_study(
     alpha_per_voxel: bool = False,
     p_snr_threshold: float = 1e-3,
     p_threshold: float = 1e-3,
+    p_snr_from: str = "all",
     device: str = "cpu",
     seed: int = 0,
     force: bool = False,
@@ -396,10 +406,10 @@ def fit_study(
     say = print if verbose else (lambda *a, **k: None)
     out = Path(out)
     inputs = check_fit_inputs(study, feature_stores, out, spaces, cv, alphas, voxel_batch, force, joint, joint_iter,
-                              partition)
-    filt = stationarity_filter(inputs.study, p_snr_threshold, say)
+                              partition, p_snr_from)
+    filt = stationarity_filter(inputs.study, p_snr_threshold, say, p_snr_from)
     say(f"{inputs.study.name}: {inputs.study.n_voxels} voxels, {len(filt.fitted)} pass the stationarity filter "
-        f"(p_SNR < {p_snr_threshold:g}); candidate spaces: {', '.join(inputs.candidates)}")
+        f"(p_SNR < {p_snr_threshold:g} from {p_snr_from} presentations); candidate spaces: {', '.join(inputs.candidates)}")
     fits = fit_candidates(inputs, filt.fitted, alphas=alphas, cv=cv, alpha_per_voxel=alpha_per_voxel,
                           p_threshold=p_threshold, device=device, voxel_batch=voxel_batch, client=client,
                           workers=workers, scheduler=scheduler, verbose=verbose, say=say)
@@ -409,7 +419,7 @@ def fit_study(
                         joint_fit)
     meta = fit_metadata(inputs, filt, fits, alphas=alphas, cv=cv, alpha_per_voxel=alpha_per_voxel,
                         p_snr_threshold=p_snr_threshold, p_threshold=p_threshold, seed=seed, device=device,
-                        joint=joint_fit)
+                        joint=joint_fit, p_snr_from=p_snr_from)
     write_fit_directory(out, inputs.study, table, fits.model, meta, t0, force)
     n_significant = int(fits.model.significant.sum())
     say(f"wrote {out}: {n_significant} of {len(filt.fitted)} fitted voxels significant "

@@ -68,6 +68,7 @@ class FitOptions:
     p_snr: float = 1e-3
     p: float = 1e-3
     seed: int = 0
+    p_snr_from: str = "all"
 
 
 @dataclass(frozen=True)
@@ -123,7 +124,7 @@ def _table(raw, where: str, spec_type, file: Path, rename: dict | None = None) -
 
 #: The type of every plan value that is not a name, a path or a list of names.
 VALUE_TYPES = {"cv": int, "seed": int, "n_bootstrap": int, "batch_size": int, "workers": int,
-               "max_parallel_fits": int, "p_snr": (int, float), "p": (int, float), "alpha_per_voxel": bool,
+               "max_parallel_fits": int, "p_snr": (int, float), "p": (int, float), "p_snr_from": str, "alpha_per_voxel": bool,
                "fast": bool, "model": str, "weights": str, "dtype": str, "store": str, "scheduler": str, "study": str, "out": str, "device": str}
 LIST_KEYS = ("layers", "spaces", "models")  # lists of names
 

@@ -78,7 +78,7 @@ def _run_fit(plan: SweepPlan, unit: Unit, client) -> None:
     o = plan.fit
     fit_study(study=unit.subject.study, feature_stores=stores, out=unit.path, spaces=unit.spec.spaces,
               alphas=o.alphas, cv=o.cv, alpha_per_voxel=o.alpha_per_voxel, p_snr_threshold=o.p_snr,
-              p_threshold=o.p, device=plan.device, seed=o.seed, force=True, verbose=False, client=client)
+              p_threshold=o.p, p_snr_from=o.p_snr_from, device=plan.device, seed=o.seed, force=True, verbose=False, client=client)
 
 
 @dataclass
