@@ -439,18 +439,62 @@ def p_snr_pooled(splits, centre_splits: bool = True, chunk_size: int | None = No
     return p
 
 
-P_SNR_SOURCES = ("all", "train", "test")
+def p_snr_combined(splits, chunk_size: int | None = None) -> np.ndarray:
+    """p_SNR from every presentation: Fisher's combination of each split's one-way ANOVA.
+
+    Each split (the training and the test images, shown in different
+    sessions) gets its own ANOVA (:func:`p_snr`); the p-values are combined as
+    ``P(chi2(2K) > -2 sum_k log p_k)``, exact when the splits' noise is
+    independent, which it is between sessions. Why not one ANOVA over all
+    images (:func:`p_snr_pooled`)? Its between-image mean square averages the
+    images' evidence with equal weight per degree of freedom, so at the seed's
+    design the 1260 training images with 2 presentations each (weak evidence
+    per image) dilute the 126 test images with 12 each: measured on a
+    generated 480 x 2 / 60 x 10 study (``bench/filter_power.py``), the pooled
+    ANOVA keeps 89% of signal voxels, fewer than the test split alone (93%),
+    and Fisher's combination 95%. Each split's ANOVA compares images within
+    that split, so a baseline that differs between sessions does not count.
+
+    Parameters
+    ----------
+    splits : sequence of arrays (R_k, N_k, V)
+        The same V voxels in every split.
+    chunk_size : int, optional
+        Voxels converted to float64 at a time.
+
+    Returns
+    -------
+    p : float64 array (V,)
+        NaN where any split's p-value is NaN (unusable voxels).
+    """
+    splits = list(splits)
+    if not splits:
+        raise InputError("p_snr_combined needs at least one split of responses")
+    n_voxels = {_check_responses(x)[2] for x in splits}
+    if len(n_voxels) != 1:
+        raise InputError(f"splits hold different numbers of voxels: {sorted(n_voxels)}")
+    with np.errstate(divide="ignore"):
+        statistic = -2.0 * sum(np.log(p_snr(x, chunk_size=chunk_size)) for x in splits)
+    return special.chdtrc(2 * len(splits), statistic)
+
+
+P_SNR_SOURCES = ("all", "train", "test", "pooled")
 
 
 def p_snr_from(responses_train, responses_test, source: str = "all",
                chunk_size: int | None = None) -> np.ndarray:
     """p_SNR of each voxel from the presentations ``source`` names.
 
-    ``"all"``: :func:`p_snr_pooled` over the training and test presentations
-    (split means removed); ``"train"`` / ``"test"``: :func:`p_snr` (the ANOVA
-    on one split's repeats; the seed's filter is ``"train"``).
+    ``"all"``: every presentation, Fisher's combination of the training and
+    the test ANOVA (:func:`p_snr_combined`); ``"train"`` / ``"test"``:
+    :func:`p_snr`, the ANOVA on one split's repeats (the seed's filter is
+    ``"train"``); ``"pooled"``: one ANOVA over all images of both splits,
+    split means removed (:func:`p_snr_pooled`; less powerful, see
+    :func:`p_snr_combined`).
     """
     if source == "all":
+        return p_snr_combined([responses_train, responses_test], chunk_size=chunk_size)
+    if source == "pooled":
         return p_snr_pooled([responses_train, responses_test], chunk_size=chunk_size)
     if source == "train":
         return p_snr(responses_train, chunk_size=chunk_size)

@@ -154,7 +154,7 @@ def test_p_snr_from_chooses_the_presentations(tiny_job, tmp_path):
     # summation order differs: F errs by ~ n_obs ulps (1200 x 1e-16 here, well-conditioned noise-scale data)
     # and p by that times F pdf(F) / sf(F), a few hundred at p ~ 1e-130: 1e-9 bounds it with room.
     rtol = 1e-9
-    np.testing.assert_allclose(default["p_snr"], rel.p_snr_pooled([study.responses_train, study.responses_test]),
+    np.testing.assert_allclose(default["p_snr"], rel.p_snr_combined([study.responses_train, study.responses_test]),
                                rtol=rtol, atol=0)
     out = tmp_path / "FIT_train"
     assert main(["fit", "--study", str(tiny_job.study), "--features", str(tiny_job.categories),
@@ -166,6 +166,26 @@ def test_p_snr_from_chooses_the_presentations(tiny_job, tmp_path):
     with pytest.raises(SystemExit):
         main(["fit", "--study", str(tiny_job.study), "--features", str(tiny_job.categories),
               "--p-snr-from", "both", "--out", str(tmp_path / "bad")])
+
+
+def test_noise_ceiling_column_by_hand(tiny_job):
+    from encoding.study import load_study
+
+    study = load_study(tiny_job.study)
+    t = read_tsv(tiny_job.fit_convnet / "voxels.tsv")
+    meta = json.loads((tiny_job.fit_convnet / "fit.json").read_text())
+    x = np.asarray(study.responses_test, dtype=np.float64)
+    R, N = x.shape[:2]
+    assert meta["repeats_test"] == R
+    for v in (0, 1, len(t["voxel"]) // 2, len(t["voxel"]) - 1):
+        z = (x[:, :, v] - x[:, :, v].mean(axis=1, keepdims=True)) / x[:, :, v].std(axis=1, keepdims=True)
+        ev = z.mean(axis=0).var(ddof=1) / z.var(axis=1, ddof=1).mean()
+        # ratios of variances of O(1) values over R * N = 240 numbers: float64 errs by ~1e-13; 1e-10 is room
+        np.testing.assert_allclose(t["noise_ceiling"][v], ev - (1 - ev) / (R - 1), rtol=0, atol=1e-10)
+    truth = read_tsv(tiny_job.study / "truth.tsv")
+    # the ceiling tracks the truth: snr^2 / (1 + snr^2) for signal voxels, ~0 for noise voxels
+    signal = truth["kind"] == "signal"
+    assert np.corrcoef(t["noise_ceiling"][signal], truth["snr"][signal] ** 2 / (1 + truth["snr"][signal] ** 2))[0, 1] > 0.8
 
 
 def test_fit_is_deterministic(tiny_job, tmp_path):

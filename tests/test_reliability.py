@@ -259,6 +259,26 @@ def test_p_snr_pooled_calibrated_with_a_session_offset():
     assert np.mean(rel.p_snr_pooled([train, test], centre_splits=False) < 1e-3) > 100 * 1e-3
 
 
+def test_p_snr_combined_is_fishers_method_by_hand():
+    rng = np.random.default_rng(8)
+    snr = np.array([0.0, 0.2, 0.5, 1.0])
+    train = snr * rng.standard_normal((30, 4)) + rng.standard_normal((2, 30, 4))
+    test = snr * rng.standard_normal((8, 4)) + rng.standard_normal((10, 8, 4)) - 3.0
+    p1, p2 = rel.p_snr(train), rel.p_snr(test)
+    q = p1 * p2
+    # chi2 with 4 df: sf(x) = exp(-x / 2) (1 + x / 2); at x = -2 log q that is q (1 - log q)
+    expected = q * (1 - np.log(q))
+    got = rel.p_snr_combined([train, test])
+    # chdtrc (Cephes igamc, ~1e-14 relative) against the closed form (a few ulps): 1e-12 leaves room
+    np.testing.assert_allclose(got, expected, rtol=1e-12, atol=0)
+    np.testing.assert_array_equal(rel.p_snr_from(train, test, "all"), got)
+    # evidence from both splits is stronger than either alone when both carry signal
+    assert got[-1] < min(p1[-1], p2[-1])
+    bad = train.copy()
+    bad[:, :, 0] = np.nan
+    assert np.isnan(rel.p_snr_combined([bad, test])[0])
+
+
 def test_p_snr_pooled_nan_for_unusable_and_bad_input():
     rng = np.random.default_rng(2)
     train, test = rng.standard_normal((2, 6, 3)), rng.standard_normal((4, 3, 3))

@@ -226,9 +226,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cv", type=int, default=5)
     p.add_argument("--alpha-per-voxel", action="store_true")
     p.add_argument("--p-snr", type=float, default=1e-3, help="stationarity filter: keep voxels with p_SNR below this")
-    p.add_argument("--p-snr-from", default="all", choices=["all", "train", "test"],
-                   help="presentations p_SNR is computed from: all (every image of train and test, a one-way "
-                        "ANOVA with the split means removed; default), train (the seed's), or test")
+    p.add_argument("--p-snr-from", default="all", choices=["all", "train", "test", "pooled"],
+                   help="presentations p_SNR is computed from: all (every presentation: Fisher's combination of "
+                        "the train and the test ANOVA; default), train (the seed's), test, or pooled (one ANOVA "
+                        "over all images, split means removed)")
     p.add_argument("--p", type=float, default=1e-3, help="significance threshold for test accuracy")
     p.add_argument("--device", default="cpu")
     p.add_argument("--seed", type=int, default=0)

@@ -16,7 +16,7 @@ from tqdm.auto import tqdm
 from encoding.errors import InputError
 from encoding.study import Categories, save_study
 from features.stimuli import study_stimuli
-from synthetic_fmri.generator import PRESETS, SourceSpace, simulate_study
+from synthetic_fmri.generator import PRESETS, Design, SourceSpace, simulate_study
 
 
 def network_sources(images: np.ndarray, workdir: Path, weights: str = "random", seed: int = 0,
@@ -46,12 +46,20 @@ def network_sources(images: np.ndarray, workdir: Path, weights: str = "random", 
 def simulate_preset(preset: str = "small", seed: int = 0, out: str | Path = "study", weights: str = "random",
                     device: str = "cpu", force: bool = False) -> Path:
     """Simulate the preset's study on the embedded stimuli and write it to ``out``."""
+    return simulate_design(PRESETS[preset], seed=seed, out=out, weights=weights, device=device, force=force,
+                           name=f"synthetic-{preset}-seed{seed}", preset=preset)
+
+
+def simulate_design(design: Design, seed: int = 0, out: str | Path = "study", weights: str = "random",
+                    device: str = "cpu", force: bool = False, name: str | None = None,
+                    preset: str | None = None) -> Path:
+    """Simulate a study of any :class:`Design` on the embedded stimuli and write it to ``out``."""
     from features.gabor import GaborPyramid
 
     out = Path(out)
     if out.exists() and not force:
         raise InputError("already exists; pass --force to overwrite", out)
-    design = PRESETS[preset]
+    name = name or f"synthetic-seed{seed}"
     train, test = study_stimuli(design.n_train, design.n_test, size=design.image_size, seed=seed)
     images = np.concatenate([train.images, test.images])
     with tempfile.TemporaryDirectory(prefix="p2v-sim-", dir=out.parent if out.parent.exists() else None) as work:
@@ -64,7 +72,7 @@ def simulate_preset(preset: str = "small", seed: int = 0, out: str | Path = "stu
         categories = Categories(names=list(train.names), train=train.labels, test=test.labels)
         study = simulate_study(
             sources, train.images, test.images, design, seed=seed, categories=categories,
-            layers=[k for k in sources if k != "gabor"], name=f"synthetic-{preset}-seed{seed}",
+            layers=[k for k in sources if k != "gabor"], name=name,
         )
         study.metadata.update({
             "preset": preset,
