@@ -7,6 +7,16 @@ filter: the percentage significantly predicted (``significant`` true in
 the voxels (:func:`encoding.stats.bootstrap_mean`; the same seed for every ROI
 and measure, so both measures see the same resamples).
 
+Beside the seed's raw measure, when the fit has a ``noise_ceiling`` column and
+records its ``repeats_test``: "% of explainable variance", the ceiling-normalised
+accuracy (as Brain-Score and the NSD papers report it) ``100 * mean(r^2) /
+mean(ceiling)`` over the ROI's stationary voxels, with each voxel's ceiling the
+single-presentation explainable variance stepped up to the R-repeat mean the
+accuracy is measured against (:func:`encoding.reliability.noise_ceiling_r`
+squared). A ratio of ROI means rather than a mean of per-voxel ratios: voxels
+with ceilings near zero would dominate the latter. Bootstrapped on the same
+resamples as the other measures.
+
 :func:`roi_table` is pure (tables in, :class:`ROITable` out); :func:`write_report`
 reads fit directories and writes ``table.csv``, ``table.md``, ``table.tex``,
 ``bars.png``/``bars.svg`` and ``report.json`` atomically. Fits made with
@@ -165,6 +175,8 @@ class ROITable:
     n_bootstrap: int
     seed: int
     notes: list[str] = field(default_factory=list)
+    pct_of_ceiling: np.ndarray | None = None  # % of explainable variance; None when no fit has a noise ceiling
+    pct_of_ceiling_sd: np.ndarray | None = None
 
     def to_markdown(self, digits: int = 1) -> str:
         """Rows = (measure, fit), columns = ROIs; cells ``mean ± sd``."""
@@ -212,7 +224,12 @@ class ROITable:
                 row += [str(self.n_voxels[f, r]), str(self.n_significant[f, r]), _num(self.pct_significant[f, r]),
                         _num(self.pct_significant_sd[f, r]), _num(self.pct_explained[f, r]),
                         _num(self.pct_explained_sd[f, r])]
+            if self.pct_of_ceiling is not None:
+                for r in range(len(self.rois)):
+                    row += [_num(self.pct_of_ceiling[f, r]), _num(self.pct_of_ceiling_sd[f, r])]
             rows.append(",".join(row))
+        if self.pct_of_ceiling is not None:
+            rows[0] += "," + ",".join(f"{roi}_pct_of_ceiling_{k}" for roi in self.rois for k in ("mean", "sd"))
         return "\n".join(rows) + "\n"
 
     def caption(self) -> str:
@@ -228,10 +245,13 @@ class ROITable:
         return " ".join([text] + self.notes)
 
     def _measures(self):
-        return (
+        measures = (
             ("% significant", self.pct_significant, self.pct_significant_sd),
             ("% explained variance", self.pct_explained, self.pct_explained_sd),
         )
+        if self.pct_of_ceiling is not None:
+            measures += (("% of explainable variance", self.pct_of_ceiling, self.pct_of_ceiling_sd),)
+        return measures
 
 
 def _cell(mean: float, sd: float, digits: int, pm: str = "±") -> str:
@@ -272,6 +292,7 @@ def roi_table(
     seed: int = 0,
     n_test: Sequence[int | None] | None = None,
     p: Sequence[float] | float = 1e-3,
+    repeats_test: Sequence[int | None] | None = None,
 ) -> ROITable:
     """Bootstrap the ROI measures of one or more fits.
 
@@ -290,6 +311,9 @@ def roi_table(
         Test-set size of each fit, for the significance cutoff in r.
     p : float or sequence of float
         Significance threshold of each fit.
+    repeats_test : sequence of int, optional
+        Test presentations averaged in each fit's accuracy; with a
+        ``noise_ceiling`` column it gives the "% of explainable variance" row.
 
     Returns
     -------
@@ -310,6 +334,10 @@ def roi_table(
     n_in_roi = np.zeros(shape, dtype=int)
     n_significant = np.zeros(shape, dtype=int)
     notes = []
+    repeats = list(repeats_test) if repeats_test is not None else [None] * n_fits
+    ceiling_pct = np.full(shape, np.nan)
+    ceiling_sd = np.full(shape, np.nan)
+    has_ceiling = False
     for f, table in enumerate(fit_tables):
         roi = np.asarray(table["roi"]).astype(str)
         stationary = as_bool(table["stationary"])
@@ -330,6 +358,10 @@ def roi_table(
             evb = bootstrap_mean(100.0 * ev, n_bootstrap=n_bootstrap, seed=seed)
             out["sig"][f, r], out["sig_sd"][f, r] = _mean_sd(sig)
             out["ev"][f, r], out["ev_sd"][f, r] = _mean_sd(evb)
+            if "noise_ceiling" in table and repeats[f]:
+                has_ceiling = True
+                ceiling_pct[f, r], ceiling_sd[f, r] = _pct_of_ceiling(
+                    ev, as_float(table["noise_ceiling"])[counted], int(repeats[f]), n_bootstrap, seed)
         empty = [name for r, name in enumerate(rois) if n_voxels[f, r] == 0]
         if empty:
             notes.append(f"{labels[f]}: no stationary voxels in {', '.join(empty)} (shown as –).")
@@ -339,7 +371,25 @@ def roi_table(
         pct_significant=out["sig"], pct_significant_sd=out["sig_sd"],
         pct_explained=out["ev"], pct_explained_sd=out["ev_sd"],
         n_test=n_tests, p=ps, r_threshold=thresholds, n_bootstrap=int(n_bootstrap), seed=int(seed), notes=notes,
+        pct_of_ceiling=ceiling_pct if has_ceiling else None, pct_of_ceiling_sd=ceiling_sd if has_ceiling else None,
     )
+
+
+def _pct_of_ceiling(explained: np.ndarray, noise_ceiling: np.ndarray, repeats: int, n_bootstrap: int,
+                    seed: int) -> tuple[float, float]:
+    """Bootstrap mean and sd of 100 * mean(r^2) / mean(ceiling of the R-repeat mean); NaN if undefined."""
+    from .reliability import noise_ceiling_r
+    from .stats import bootstrap_means
+
+    ceiling = noise_ceiling_r(noise_ceiling, repeats) ** 2
+    if not np.isfinite(ceiling).all():
+        return float("nan"), float("nan")
+    draws = bootstrap_means(np.stack([explained, ceiling], axis=1), n_bootstrap=n_bootstrap, seed=seed).draws
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = 100.0 * draws[:, 0] / draws[:, 1]
+    if not np.isfinite(ratio).all():
+        return float("nan"), float("nan")
+    return float(ratio.mean()), float(ratio.std(ddof=1)) if ratio.size > 1 else float("nan")
 
 
 def _mean_sd(result) -> tuple[float, float]:
@@ -499,6 +549,7 @@ def write_report(
     table = roi_table(
         [f.voxels for f in loaded], rois=rois, labels=labels, n_bootstrap=n_bootstrap, seed=seed,
         n_test=[f.n_test for f in loaded], p=[f.p_threshold for f in loaded],
+        repeats_test=[f.meta.get("repeats_test") for f in loaded],
     )
     if rois is None:
         table.notes.append("ROI order: no study.json found, default order used.")

@@ -103,6 +103,39 @@ def test_bootstrap_cells_match_direct_numpy():
             assert table.n_voxels[f, r] == counted.sum()
 
 
+def test_pct_of_explainable_variance_by_hand(tmp_path):
+    rng = np.random.default_rng(4)
+    t = fake_fit_table(rng)
+    n = len(t["voxel"])
+    t["noise_ceiling"] = rng.uniform(0.05, 0.6, n)  # single-presentation explainable variance
+    R, B, seed = 6, 250, 3
+    table = roi_table([t], rois=ROIS, n_bootstrap=B, seed=seed, repeats_test=[R])
+    stationary = t["stationary"] == "true"
+    for r, roi in enumerate(ROIS):
+        counted = (t["roi"] == roi) & stationary
+        if not counted.any():
+            assert np.isnan(table.pct_of_ceiling[0, r])
+            continue
+        ev, c = t["explained_variance"][counted], t["noise_ceiling"][counted]
+        ceiling = R * c / (1 + (R - 1) * c)  # Spearman-Brown: explainable variance of the mean of R repeats
+        index = np.random.default_rng(seed).integers(0, len(ev), size=(B, len(ev)))
+        ratios = np.array([100 * ev[i].mean() / ceiling[i].mean() for i in index])
+        # Each ratio: two means of non-negative values (gamma(n + 1) each) and a division; their mean adds
+        # gamma(B + 1); the sd sees the ratios' errors against its own size; both sides err (factor 2).
+        mean_tol = 2 * (2 * gamma64(len(ev) + 1) + 4 * F64 + gamma64(B + 1))
+        sd = ratios.std(ddof=1)
+        sd_tol = 2 * ((2 * gamma64(len(ev) + 1) + 4 * F64) * 2 * ratios.max() / sd + gamma64(B + 3))
+        np.testing.assert_allclose(table.pct_of_ceiling[0, r], ratios.mean(), rtol=mean_tol)
+        np.testing.assert_allclose(table.pct_of_ceiling_sd[0, r], sd, rtol=sd_tol)
+        # Normalising by the single-presentation ceiling instead would be larger by ~ the step-up factor.
+        assert table.pct_of_ceiling[0, r] < 100 * ev.mean() / c.mean()
+    assert "% of explainable variance" in table.to_markdown()
+    # Without repeats_test (an old fit.json) or the column, the row is absent.
+    assert roi_table([t], rois=ROIS, n_bootstrap=B).pct_of_ceiling is None
+    assert "% of explainable variance" not in roi_table([fake_fit_table(rng)], rois=ROIS, n_bootstrap=B,
+                                                        repeats_test=[R]).to_markdown()
+
+
 def test_significant_counts_equal_voxels_tsv(tmp_path, capsys):
     rng = np.random.default_rng(0)
     fits = [write_fit(tmp_path / "fit_a", fake_fit_table(rng)), write_fit(tmp_path / "fit_b", fake_fit_table(rng, p_significant=0.9), n_test=60)]

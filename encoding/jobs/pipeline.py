@@ -6,7 +6,7 @@ The seed's protocol, step by step:
    (counted in a warning, marked in ``voxels.tsv``), so they never touch the fit.
 2. *Stationarity filter* — SNR from the repeated training presentations,
    p_SNR (by default) from every presentation of every image, train and test
-   (``p_snr_from``: ``all``, ``train`` as the seed, or ``test``; see
+   (``p_snr_from``: ``all``, ``train`` as the seed, ``test`` or ``pooled``; see
    :func:`encoding.reliability.p_snr_from`); only voxels with p_SNR < 0.001
    are fitted.
 3. *Per-space ridge* — for each candidate space, ridge on the repeat-averaged
@@ -18,6 +18,11 @@ The seed's protocol, step by step:
    candidate spaces on the same voxels, folds and alpha grid, and the variance
    partition of its test predictions: what each space explains uniquely, and
    what they share. It only adds columns: steps 1-5 are computed as without it.
+7. *Noise ceiling* — every usable voxel's explainable variance of a single
+   test presentation, bias-corrected for the number of test repeats R
+   (``ev - (1 - ev) / (R - 1)``, :func:`encoding.reliability.explainable_variance`),
+   as ``noise_ceiling``; the report steps it up to the R-repeat mean the
+   accuracy is measured against.
 
 Fit directory (contract): ``voxels.tsv``, ``fit.json`` and, when the study has a
 mask, one ``<measure>.nii.gz`` per per-voxel measure of ``voxels.tsv``
@@ -43,6 +48,7 @@ from encoding.info import versions
 from encoding.model import ModelFit, fit_candidate_spaces
 from encoding.partition import VariancePartition, product_partition, r2, set_partition
 from encoding.reliability import P_SNR_SOURCES
+from encoding.reliability import explainable_variance as compute_explainable_variance
 from encoding.reliability import p_snr_from as compute_p_snr_from
 from encoding.reliability import snr as compute_snr
 from encoding.reliability import usable_voxels
@@ -300,6 +306,7 @@ def fit_metadata(inputs: FitInputs, filt: Stationarity, fits: SpaceFits, *, alph
         "p_snr_from": p_snr_from,
         "n_train": study.n_train,
         "n_test": study.n_test,
+        "repeats_test": int(study.responses_test.shape[0]),
         "n_voxels": study.n_voxels,
         "n_excluded": filt.n_excluded,
         "n_stationary": int(len(filt.fitted)),
@@ -416,7 +423,7 @@ def fit_study(
     joint_fit = fit_joint(inputs, filt.fitted, n_iter=joint_iter, partition=partition, alphas=alphas, cv=cv, seed=seed,
                           device=device, voxel_batch=voxel_batch, verbose=verbose, say=say) if joint else None
     table = voxel_table(inputs.study, fits.model, filt.fitted, filt.snr, filt.p_snr, filt.stationary, filt.note,
-                        joint_fit)
+                        joint_fit, noise_ceiling=noise_ceiling(inputs.study, filt.usable))
     meta = fit_metadata(inputs, filt, fits, alphas=alphas, cv=cv, alpha_per_voxel=alpha_per_voxel,
                         p_snr_threshold=p_snr_threshold, p_threshold=p_threshold, seed=seed, device=device,
                         joint=joint_fit, p_snr_from=p_snr_from)
@@ -427,9 +434,21 @@ def fit_study(
     return out
 
 
+def noise_ceiling(study: Study, usable: np.ndarray) -> np.ndarray:
+    """Step 7: each usable voxel's explainable variance of one test presentation (bias-corrected); NaN elsewhere."""
+    ceiling = np.full(study.n_voxels, np.nan)
+    idx = np.flatnonzero(usable)
+    ceiling[idx] = compute_explainable_variance(np.asarray(study.responses_test[:, :, idx]))
+    return ceiling
+
+
 def voxel_table(study: Study, model: ModelFit, fitted: np.ndarray, snr, p_snr, stationary, note,
-                joint: JointFit | None = None) -> dict:
-    """The rows of voxels.tsv: every voxel, fit columns empty where not fitted; the joint columns with ``joint``."""
+                joint: JointFit | None = None, noise_ceiling=None) -> dict:
+    """The rows of voxels.tsv: every voxel, fit columns empty where not fitted; the joint columns with ``joint``.
+
+    ``noise_ceiling`` (V,), when given, becomes the column of that name after ``note`` (0.2.0's columns keep
+    their positions), before the joint columns.
+    """
     n = study.n_voxels
 
     def spread(values, fill=np.nan, dtype=float):
@@ -460,6 +479,8 @@ def voxel_table(study: Study, model: ModelFit, fitted: np.ndarray, snr, p_snr, s
         alpha[chosen] = np.broadcast_to(np.asarray(model.per_space[s].alpha, dtype=float), chosen.shape)[chosen]
     table["alpha"] = spread(alpha)  # ridge penalty of the best space, for refits (tuning)
     table["note"] = note
+    if noise_ceiling is not None:
+        table["noise_ceiling"] = np.asarray(noise_ceiling, dtype=float)
     if joint is not None:  # after every column of a fit without it: readers by position are not moved
         table["joint_test_r"] = spread(joint.test_r)
         table["joint_r2"] = spread(joint.partition.joint)
