@@ -27,6 +27,30 @@ to the sample correlation of ``s_a`` and ``s_b``: exactly when the two are
 uncorrelated over the images). ``truth.tsv`` then gains a column
 ``mixture_share`` (``w``; empty for other voxels) and ``space`` reads ``a+b``.
 Without mixtures nothing changes, random draws included.
+
+fMRI-like cortex (the presets' model, chosen so that ``p2v demo``'s ROI table
+has the magnitudes and shape of the seed's Table 9.1; see the README):
+
+- *SNR per ROI* (``Design.snr_by_roi``): single-trial SNR is log-uniform in a
+  range of its own per ROI, low in V3/V4 and highest in the face and body
+  areas, as the seed's % significant voxels suggest.
+- *Baseline mixtures* (``Design.baseline_mix``): in ROIs where the seed finds ConvNet
+  and Baseline equal (V1-V3, FFA, EBA, PPA), a network-driven voxel's signal
+  is ``sqrt(1 - m) * layer + sqrt(m) * baseline`` with ``m`` the ROI's share
+  and the baseline the ROI's own (Gabor energy early, the preferred category
+  late), so both models explain part of it; in V4, LO and OFA ``m`` is small
+  and only the network explains most of the signal. ``truth.tsv``'s
+  ``space`` stays the layer (the share is in ``study.json``'s design).
+- *Unexplained tuning* (``Design.feature_share``): real voxels repeat far
+  better than any model predicts them. Only that share of a signal voxel's
+  image-locked variance comes from its source; the rest is image-locked too
+  (it repeats, so the voxel passes the stationarity filter and has a high
+  noise ceiling) but is a random function of the image that no candidate
+  space spans. This, not the noise level, is what keeps the seed's % explained
+  variance at 4-20% while 16-69% of repeatable voxels are significant. With
+  ``feature_share_shape`` k > 0 each voxel draws its share from a Gamma(k)
+  with the ROI's mean (clipped at 1): a few well and many poorly explained
+  voxels, as in real ROIs.
 """
 from __future__ import annotations
 
@@ -71,6 +95,15 @@ class Design:
     share_nonstationary: float = 0.1
     snr_range: tuple[float, float] = (0.5, 2.0)  # log-uniform, signal sd / noise sd
     rois: tuple[str, ...] = ROIS
+    # Per-ROI SNR ranges (log-uniform), overriding snr_range for the ROIs named.
+    snr_by_roi: Mapping[str, tuple[float, float]] = field(default_factory=dict)
+    # Per-ROI share of a network-driven voxel's signal variance that comes from the ROI's baseline space.
+    baseline_mix: Mapping[str, float] = field(default_factory=dict)
+    # Per-ROI share of a voxel's image-locked variance its source explains (the rest no space can predict).
+    feature_share: Mapping[str, float] = field(default_factory=dict)
+    # 0: every voxel of the ROI has that share; k > 0: each draws Gamma(k) with that mean (clipped at 1),
+    # a skewed spread (many poorly, a few well explained voxels) like real ROIs'.
+    feature_share_shape: float = 0.0
     # Share of voxels driven by a baseline space instead of a network layer.
     gabor_share: Mapping[str, float] = field(default_factory=lambda: {"V1": 0.25, "V2": 0.2, "V3": 0.1})
     category_share: Mapping[str, float] = field(
@@ -82,12 +115,29 @@ class Design:
     mixture_range: tuple[float, float] = (0.1, 0.9)
 
 
+#: The fMRI-like cortex of the presets (see the module docstring), chosen by fitting `small` (seed 0, random
+#: AlexNet weights) until its ROI table had Table 9.1's magnitudes (each cell within a factor ~1.5) and shape.
+FMRI_LIKE: dict = {
+    "snr_by_roi": {"V1": (0.2, 0.9), "V2": (0.2, 0.8), "V3": (0.15, 0.7), "V4": (0.15, 0.7), "LO": (0.2, 0.9),
+                   "OFA": (0.25, 1.1), "FFA": (0.25, 1.2), "EBA": (0.25, 1.1), "PPA": (0.2, 1.0)},
+    # equal models where the seed finds them equal; V4, LO, OFA mostly network-driven
+    "baseline_mix": {"V1": 0.6, "V2": 0.75, "V3": 0.7, "V4": 0.25, "LO": 0.25, "OFA": 0.25, "FFA": 0.3, "EBA": 0.25,
+                     "PPA": 0.35},
+    "category_share": {"OFA": 0.1, "FFA": 0.1, "EBA": 0.1, "PPA": 0.1},
+    "feature_share": {"V1": 0.25, "V2": 0.21, "V3": 0.22, "V4": 0.14, "LO": 0.32, "OFA": 0.48, "FFA": 0.65,
+                      "EBA": 0.5, "PPA": 0.52},
+    "feature_share_shape": 1.0,
+}
+
 PRESETS: dict[str, Design] = {
     # The seed's design: 1260 training images shown twice, 126 test images 12 times.
-    "paper": Design(voxels_per_roi=1000),
-    "small": Design(voxels_per_roi=150),
+    "paper": Design(voxels_per_roi=1000, **FMRI_LIKE),
+    "small": Design(voxels_per_roi=150, **FMRI_LIKE),
+    # The tests' study: Table 9.1's shape (the mixtures), but SNR high and every voxel's signal explainable, so
+    # that 24 voxels per ROI and 40 test images still recover layers plainly.
     "tiny": Design(
-        n_train=240, n_test=40, repeats_train=2, repeats_test=6, voxels_per_roi=24, image_size=64, snr_range=(1.0, 3.0)
+        n_train=240, n_test=40, repeats_train=2, repeats_test=6, voxels_per_roi=24, image_size=64, snr_range=(1.0, 3.0),
+        baseline_mix=FMRI_LIKE["baseline_mix"], category_share=FMRI_LIKE["category_share"],
     ),
 }
 
@@ -136,6 +186,9 @@ def assign_sources(
             space[v] = layers[layer_for_roi(rois.index(roi), len(rois), len(layers), rng)]
     lo, hi = np.log(design.snr_range[0]), np.log(design.snr_range[1])
     snr = np.exp(rng.uniform(lo, hi, size=n))
+    for roi, (a, b) in design.snr_by_roi.items():
+        in_roi = layout.roi == roi
+        snr[in_roi] = np.exp(rng.uniform(np.log(a), np.log(b), size=int(in_roi.sum())))
     space[kind == "noise"] = ""
     snr[kind == "noise"] = 0.0
     return kind, space, snr
@@ -227,6 +280,23 @@ def _mix_sources(spaces: Mapping[str, SourceSpace], design: Design, kind, space,
     share[members] = w
     return share
 
+def _mix_baselines(signal, space, layout, layers, design, spaces, categories, names, rng) -> None:
+    """In place: network-driven voxels of ROIs in ``design.baseline_mix`` take that share of their variance
+    from the ROI's baseline (the preferred category where the ROI has one, else Gabor energy)."""
+    labels = None if categories is None else np.concatenate([categories.train, categories.test])
+    for roi, share in design.baseline_mix.items():
+        members = np.flatnonzero((layout.roi == roi) & np.isin(space, layers))
+        if len(members) == 0 or share <= 0:
+            continue
+        preferred = _preferred(roi, names) if names else None
+        if preferred is not None and labels is not None:
+            base = category_signals(labels, names.index(preferred), len(members), rng)
+        elif "gabor" in spaces:
+            base = source_signals(spaces["gabor"], len(members), rng)
+        else:
+            continue
+        signal[:, members] = _standardise(np.sqrt(1 - share) * signal[:, members] + np.sqrt(share) * base)
+
 
 def simulate_study(
     spaces: Mapping[str, SourceSpace | np.ndarray],
@@ -287,6 +357,15 @@ def simulate_study(
             signal[:, members] = source_signals(spaces[space_name], len(members), rng)
 
     mixture = _mix_sources(spaces, design, kind, space, signal, rng) if design.mixture_share > 0 else None
+
+    if design.baseline_mix:
+        _mix_baselines(signal, space, layout, layers, design, spaces, categories, names, rng)
+    for roi, share in design.feature_share.items():
+        members = np.flatnonzero((layout.roi == roi) & (kind != "noise"))
+        unexplained = rng.standard_normal((n_all, len(members)))  # image-locked, outside every space
+        k = design.feature_share_shape
+        share = np.minimum(rng.gamma(k, share / k, len(members)), 1.0) if k > 0 else share
+        signal[:, members] = _standardise(np.sqrt(share) * signal[:, members] + np.sqrt(1 - share) * unexplained)
 
     responses = {}
     for split, rows, repeats in (

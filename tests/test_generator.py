@@ -88,3 +88,26 @@ def test_deterministic_and_round_trips(study, tmp_path):
     np.testing.assert_array_equal(loaded.responses_test, study.responses_test)
     assert list(loaded.truth["space"]) == list(study.truth["space"])
     assert loaded.mask is not None and loaded.mask.get_fdata().sum() == study.n_voxels
+
+
+def test_feature_share_and_snr_by_roi():
+    """feature_share: that share of a voxel's image-locked variance is a linear function of its source."""
+    rng = np.random.default_rng(5)
+    n_train, n_test, p = 1000, 20, 40  # dense voxels weight a random fifth of features: ~8 here, never none
+    design = Design(n_train=n_train, n_test=n_test, repeats_train=4, repeats_test=2, voxels_per_roi=30,
+                    share_noise=0.0, share_nonstationary=0.0, rois=("V1", "V2"), snr_range=(50.0, 50.0),
+                    snr_by_roi={"V1": (30.0, 40.0)}, feature_share={"V1": 0.25})
+    features = rng.standard_normal((n_train + n_test, p)).astype(np.float32)
+    images = np.zeros((n_train + n_test, 4, 4, 3), dtype=np.uint8)
+    study = simulate_study({"fc6": SourceSpace(features, (p,))}, images[:n_train], images[n_train:], design, seed=2)
+    roi, snr = np.asarray(study.voxels["roi"]), np.asarray(study.truth["snr"])
+    assert np.all((snr[roi == "V1"] >= 30) & (snr[roi == "V1"] <= 40)) and np.allclose(snr[roi == "V2"], 50, rtol=1e-12)  # exp(log(50)): an ulp or two
+    y = np.asarray(study.responses_train, dtype=np.float64).mean(0)
+    X = np.column_stack([np.ones(n_train), features[:n_train]])
+    fitted = X @ np.linalg.lstsq(X, y, rcond=None)[0]
+    r2 = 1 - ((y - fitted) ** 2).sum(0) / ((y - y.mean(0)) ** 2).sum(0)
+    # Noise is 1/(snr^2 R) <= 1/3600 of the variance; OLS on 40 features over 1000 images adds ~0.75 * 40/1000
+    # = 0.03 to V1's R^2 by chance (the unexplained part's overlap with the features), with sd ~0.01 over 30
+    # voxels: V2 (all explained) > 0.95; V1's mean within 0.08 of 0.25 (a wrong share, 0.5 or 1, fails).
+    assert r2[roi == "V2"].min() > 0.95
+    assert abs(r2[roi == "V1"].mean() - 0.25) < 0.08, r2[roi == "V1"].mean()
