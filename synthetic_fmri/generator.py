@@ -133,11 +133,16 @@ PRESETS: dict[str, Design] = {
     # The seed's design: 1260 training images shown twice, 126 test images 12 times.
     "paper": Design(voxels_per_roi=1000, **FMRI_LIKE),
     "small": Design(voxels_per_roi=150, **FMRI_LIKE),
-    # The tests' study: Table 9.1's shape (the mixtures), but SNR high and every voxel's signal explainable, so
-    # that 24 voxels per ROI and 40 test images still recover layers plainly.
+    # The tests' study: Table 9.1's shape, but SNR high and every voxel's signal explainable, so that 24 voxels per
+    # ROI and 40 test images still recover layers plainly. Equal models in V1-V3 come from Gabor-driven voxels
+    # (a network-driven voxel there keeps its layer pure: Gabor energy mixed into it is better fitted by conv3-4
+    # than by its own layer), in FFA/EBA/PPA from category mixtures; V4, LO and OFA are network-driven. Chosen on
+    # seeds 0-2: ConvNet minus Baseline explained variance 6.5-11 bootstrap sds in V4/LO/OFA, within 2.4 elsewhere
+    # (within 1.5 at seed 0, the tests' study).
     "tiny": Design(
         n_train=240, n_test=40, repeats_train=2, repeats_test=6, voxels_per_roi=24, image_size=64, snr_range=(1.0, 3.0),
-        baseline_mix=FMRI_LIKE["baseline_mix"], category_share=FMRI_LIKE["category_share"],
+        gabor_share={"V1": 0.85, "V2": 0.8, "V3": 0.8}, category_share={"FFA": 0.1, "EBA": 0.1, "PPA": 0.1},
+        baseline_mix={"FFA": 0.3, "EBA": 0.35, "PPA": 0.25},
     ),
 }
 

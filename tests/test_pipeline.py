@@ -219,3 +219,27 @@ def test_convnet_beats_baseline_where_the_generator_says(tiny_job):
     baseline_driven = kept & np.isin(truth["space"], ["gabor", "categories"])
     assert np.mean(conv["test_r"][net] - base["test_r"][net]) > 0
     assert np.mean(base["test_r"][baseline_driven] - conv["test_r"][baseline_driven]) > 0
+
+
+def test_roi_table_shape_at_tiny(tiny_job):
+    """Table 9.1's shape from the tiny preset, through the report's own bootstrap table.
+
+    ConvNet minus Baseline % explained variance, in bootstrap sds of the difference (encoding.jobs.demo.
+    table_shape): more than 3 in each of V4, LO and OFA (a clear margin), within 2 in every other ROI (the
+    seed's own table differs by up to 1.2 there). Before the preset took the shape (main's tiny preset of
+    0.2.0) the ConvNet was ahead by > 5 sds in V1-V3 as well, and this test failed.
+    """
+    import dataclasses
+
+    from encoding.jobs.demo import AHEAD_ROIS, table_shape
+    from encoding.report import roi_table
+
+    fits = [read_tsv(tiny_job.fit_convnet / "voxels.tsv"), read_tsv(tiny_job.fit_baseline / "voxels.tsv")]
+    table = roi_table(fits, rois=ROIS, labels=["ConvNet", "Baseline"], n_bootstrap=1000, seed=0, n_test=[40, 40])
+    shape = table_shape(dataclasses.asdict(table))
+    z = dict(zip(shape.rois, np.round(shape.z, 2)))
+    for roi in AHEAD_ROIS:
+        assert z[roi] > 3, (roi, z)
+    for roi in set(ROIS) - set(AHEAD_ROIS):
+        assert abs(z[roi]) < 2, (roi, z)
+    assert shape.holds

@@ -209,3 +209,50 @@ def test_bad_input(tmp_path):
         write_report([fit], tmp_path / "R", n_bootstrap=10)
     with pytest.raises(InputError, match=r"fit\.json: file is missing"):
         write_report([tmp_path / "R"], tmp_path / "R2", n_bootstrap=10)
+
+
+def test_demo_prints_the_seed_table_beside_ours(tmp_path):
+    from encoding.jobs.demo import SEED_ROIS, SEED_TABLE_9_1, seed_comparison
+
+    rng = np.random.default_rng(6)
+    fits = [write_fit(tmp_path / "c", fake_fit_table(rng)), write_fit(tmp_path / "b", fake_fit_table(rng))]
+    table = write_report(fits, tmp_path / "R", labels=["ConvNet", "Baseline"], n_bootstrap=50, seed=0)
+    text = seed_comparison(json.loads((tmp_path / "R" / "report.json").read_text()))
+    rows = {tuple(c.strip() for c in line.split("|")[1:3]): [c.strip() for c in line.split("|")[3:-1]]
+            for line in text.splitlines()[2:] if line.startswith("| %")}
+    assert len(rows) == 4
+    for row in SEED_TABLE_9_1:
+        ours = table.pct_significant if row.measure == "% significant" else table.pct_explained
+        f = table.labels.index(row.model)
+        for roi, cell, seed_mean in zip(SEED_ROIS, rows[(row.measure, row.model)], row.mean):
+            have = roi in table.rois and table.n_voxels[f, table.rois.index(roi)] > 0
+            value = f"{ours[f, table.rois.index(roi)]:.1f}" if have else "–"
+            assert cell == f"{value} ({seed_mean:.1f})", (row.measure, row.model, roi, cell)
+
+
+def test_table_shape_reads_the_seed_as_printed():
+    """The shape check on the seed's own Table 9.1 and on tables that lack the shape."""
+    from encoding.jobs.demo import SEED_ROIS, seed_shape, table_shape
+
+    seed = seed_shape()
+    # V4: (4.7 - 3.5) / hypot(0.3, 0.2); LO (10.8 - 8.4) / hypot(0.8, 0.6) = 2.4; OFA 3.6 / hypot(2.0, 1.3)
+    np.testing.assert_allclose(seed.z[3:6], [1.2 / np.hypot(0.3, 0.2), 2.4, 3.6 / np.hypot(2.0, 1.3)], rtol=1e-12)
+    assert seed.ahead == ("V4",) and set(seed.equal) == set(SEED_ROIS) - {"V4", "LO"} and not seed.holds
+    assert seed_shape(ahead_sd=1.4).holds  # ahead by 1.5-3.3 sds, within 1.2 elsewhere
+
+    def report(conv, base, sd=1.0):
+        return {"labels": ["ConvNet", "Baseline"], "rois": list(SEED_ROIS), "pct_explained": [conv, base],
+                "pct_explained_sd": [[sd] * 9, [sd] * 9]}
+
+    base = [10.0] * 9
+    shaped = [10.0, 11.0, 9.0, 15.0, 15.0, 15.0, 10.0, 12.0, 10.0]  # ahead by 5 / sqrt(2) = 3.5 sds
+    assert table_shape(report(shaped, base)).holds
+    ahead_everywhere = [15.0] * 9
+    assert not table_shape(report(ahead_everywhere, base)).holds
+    assert not table_shape(report(base, base)).holds  # equal everywhere: not ahead in V4/LO/OFA
+    worse_in_v1 = list(shaped)
+    worse_in_v1[0] = 7.0  # Baseline ahead by 2.1 sds
+    assert not table_shape(report(worse_in_v1, base)).holds
+    missing = report(shaped, base)
+    missing["rois"] = list(SEED_ROIS[:-1])  # no PPA: NaN, neither equal nor ahead
+    assert not table_shape(missing).holds
