@@ -250,6 +250,7 @@ def test_a_failed_extraction_fails_its_fits_only(tiny_job, tmp_path):
     ('out = "o"\n[[subjects]]\nstudy = "S"\n[[models]]\nmodel = "gabor"\n[fit]\ncv = 1\n', "cv"),
     ('[[subjects]]\nstudy = "S"\n[[models]]\nmodel = "gabor"\n', "missing 'out'"),
     ('out = "o"\n[[subjects]]\nstudy = "S"\n[[models]]\nmodel = "gabor"\n[fit]\ncv = "5"\n', "cv must be int"),
+    ('out = "o"\n[[subjects]]\nstudy = "S"\n[[models]]\nmodel = "gabor"\n[fit]\np_snr_from = "both"\n', "p_snr_from must be one of"),
     ('out = "o"\n[[subjects]]\nstudy = "S"\n[[models]]\nmodel = "gabor"\nfast = 1\n', "fast must be bool"),
     ('out = "o"\n[[subjects]]\nstudy = "S"\n[[models]]\nmodel = "gabor"\n[[fits]]\nmodels = "gabor"\n', "list of names"),
     ('out = "o"\n[[subjects]\n', "not valid TOML"),

@@ -21,6 +21,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from encoding.errors import InputError
+from encoding.reliability import P_SNR_SOURCES
 
 NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 STUDY_FILES = ("study.json", "stimuli_train.npy", "stimuli_test.npy", "responses_train.npy", "responses_test.npy",
@@ -216,6 +217,8 @@ def plan_from_dict(raw: dict, file: Path | None = None) -> SweepPlan:
     fit = FitOptions(**_table(raw.get("fit", {}), "[fit]", FitOptions, where))
     if fit.cv < 2 or fit.alphas is not None and (len(fit.alphas) == 0 or min(fit.alphas) <= 0):
         raise InputError("[fit]: cv must be at least 2 and alphas positive", where)
+    if fit.p_snr_from not in P_SNR_SOURCES:
+        raise InputError(f"[fit]: p_snr_from must be one of {', '.join(P_SNR_SOURCES)}, got {fit.p_snr_from!r}", where)
     engine = EngineOptions(**_table(raw.get("engine", {}), "[engine]", EngineOptions, where))
     return SweepPlan(
         path=file.resolve() if file is not None else None,
