@@ -20,8 +20,10 @@ A fit made with ``p2v fit --joint`` (columns ``unique_r2__<space>``) adds the
 variance-partition maps:
 
 * **Unique variance maps**, one per space: its unique test R^2, on a diverging
-  map over [-top, top] with the same top for every space (negative estimates
-  are drawn, blue, not clipped); grey where not fitted.
+  map over [-top, top] with the same top for every space (:func:`unique_vmax`:
+  the 99th percentile of |unique R^2|, so one outlier does not wash the map
+  out; beyond it the end colours); negative estimates are drawn, blue; grey
+  where not fitted.
 * **Adds-most map**: per voxel, the space with the largest unique R^2, in that
   space's colour of the layer map (:func:`layer_palette` over ``fit.json``'s
   spaces); pale where no space adds anything (every unique R^2 <= 0).
@@ -308,6 +310,14 @@ def unique_r2(fit: FitDirectory, stationary: np.ndarray) -> tuple[list[str], np.
                                                                 for c in columns])
 
 
+def unique_vmax(unique: np.ndarray) -> float:
+    """Top of the unique-variance colour scale: the 99th percentile of |unique R^2| over fitted voxels and
+    spaces, rounded up to 0.05; the rarer, larger values take the end colours (the colour bar's arrows)."""
+    finite = np.abs(unique[np.isfinite(unique)])
+    top = float(np.percentile(finite, 99)) if finite.size else 0.0
+    return max(0.05, round(float(np.ceil(top / 0.05 - 1e-9)) * 0.05, 2))
+
+
 def unique_colors(values: np.ndarray, stationary: np.ndarray, vmax: float) -> np.ndarray:
     """RGBA per voxel: unique R^2 on :data:`UNIQUE_CMAP` over [-vmax, vmax]; grey where not fitted."""
     return accuracy_colors((values + vmax) / 2, stationary & np.isfinite(values), vmax, cmap=UNIQUE_CMAP)
@@ -329,7 +339,7 @@ def plot_unique_map(data: FlatmapData, values: np.ndarray, space: str, vmax: flo
     fig, ax = _figure(data)
     draw_flatmap(ax, data, unique_colors(values, data.stationary, vmax))
     bar = fig.colorbar(ScalarMappable(Normalize(-vmax, vmax), matplotlib.colormaps[UNIQUE_CMAP]), ax=ax, shrink=0.8,
-                       pad=0.01)
+                       pad=0.01, extend="both")
     bar.set_label(f"unique test R² of {space} (grey: not fitted)")
     ax.set_title(title or f"Unique variance: {space}")
     return fig
@@ -362,7 +372,7 @@ def _partition_figures(tmp: Path, data: FlatmapData, fit_dir: FitDirectory, name
     spaces, unique = unique_r2(fit_dir, data.stationary)
     if not spaces:
         return None
-    vmax = accuracy_vmax(np.abs(unique))
+    vmax = unique_vmax(unique)
     figures = [(f"unique_{s}", plot_unique_map(data, unique[k], s, vmax, title=f"{name}: unique variance of {s}"))
                for k, s in enumerate(spaces)]
     figures.append(("adds_most", plot_adds_most_map(data, spaces, unique, title=f"{name}: the space that adds most")))
