@@ -50,7 +50,7 @@ def make_subject(root: Path, name: str, n_train: int, n_test: int, voxels: int, 
     """A study and its feature store: voxels read out one space each, plus noise."""
     from encoding.study import Study, save_study
     from features.extract import images_sha256
-    from features.store import StoreWriter
+    from features.store import write_arrays
 
     rng = np.random.default_rng(seed)
     n = n_train + n_test
@@ -81,16 +81,8 @@ def make_subject(root: Path, name: str, n_train: int, n_test: int, voxels: int, 
         "model": "synthetic", "layers": list(X), "nodes": None, "weights": {"kind": "random", "seed": seed},
         "preprocessing": {"bench": "bench_dask"}, "images_sha256": images_sha256([images[:n_train], images[n_train:]]),
         "n_train": n_train, "n_test": n_test, "dtype": "float32", "fast": False,
-        "spaces": {k: {"shape": [features]} for k in X},
     }
-    writer = StoreWriter(store_dir, manifest, batch_size=n, checkpoint_seconds=0, log=lambda *_: None)
-    for start, stop in writer.chunks():
-        window = writer.window(start, stop)
-        for k, arr in window.items():
-            arr[:] = X[k][start:stop]
-        del window, arr
-        writer.commit(stop)
-    writer.finish(note="synthetic features for bench/bench_dask.py")
+    write_arrays(store_dir, X, manifest, note="synthetic features for bench/bench_dask.py")
     return study_dir, store_dir
 
 

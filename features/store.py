@@ -207,6 +207,25 @@ def _write_json(path: Path, value: dict) -> None:
     os.replace(tmp, path)
 
 
+def write_arrays(out: str | Path, arrays: Mapping[str, np.ndarray], manifest: Mapping, **fields) -> FeatureStore:
+    """Write features already in memory as a store: one (N, ...) array per space, training images first.
+
+    ``manifest`` is :class:`StoreWriter`'s less ``spaces``, which the arrays'
+    per-image shapes fill in; ``fields`` go to :meth:`StoreWriter.finish`. One
+    chunk, no checkpoints: for synthetic or precomputed features (tests, benchmarks).
+    """
+    n = len(next(iter(arrays.values())))
+    full = {**manifest, "spaces": {k: {"shape": list(np.shape(v)[1:])} for k, v in arrays.items()}}
+    writer = StoreWriter(out, full, batch_size=max(n, 1), checkpoint_seconds=0, log=lambda *_: None)
+    for start, stop in writer.chunks():
+        window = writer.window(start, stop)
+        for name, dest in window.items():
+            dest[:] = arrays[name][start:stop]
+        del window, dest  # the memory maps are released before the commit flushes them
+        writer.commit(stop)
+    return writer.finish(**fields)
+
+
 class StoreWriter:
     """Fill a feature store chunk by chunk, resumably, under ``.<name>.partial``.
 

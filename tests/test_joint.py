@@ -11,7 +11,7 @@ from encoding.jobs.cli import main
 from encoding.study import save_study
 from encoding.tsv import read_tsv
 from features.extract import images_sha256
-from features.store import StoreWriter
+from features.store import write_arrays
 from synthetic_fmri.generator import Design, simulate_study
 
 # The study of tests/test_partition_truth.py: independent spaces, every signal voxel a mixture of both
@@ -27,16 +27,8 @@ def write_store(path, spaces: dict, images) -> None:
         "model": "synthetic", "layers": list(spaces), "nodes": None, "weights": {"kind": "random", "seed": 0},
         "preprocessing": {"test": "test_joint"}, "images_sha256": images_sha256([images[:N_TRAIN], images[N_TRAIN:]]),
         "n_train": N_TRAIN, "n_test": N_TEST, "dtype": "float32", "fast": False,
-        "spaces": {k: {"shape": [v.shape[1]]} for k, v in spaces.items()},
     }
-    writer = StoreWriter(path, manifest, batch_size=N_TRAIN + N_TEST, checkpoint_seconds=0, log=lambda *_: None)
-    for start, stop in writer.chunks():
-        window = writer.window(start, stop)
-        for k, arr in window.items():
-            arr[:] = spaces[k][start:stop]
-        del window, arr
-        writer.commit(stop)
-    writer.finish(note="synthetic features for tests/test_joint.py")
+    write_arrays(path, spaces, manifest, note="synthetic features for tests/test_joint.py")
 
 
 @pytest.fixture(scope="module")
