@@ -105,11 +105,15 @@ def flatmap_data(fit: FitDirectory, x: np.ndarray, y: np.ndarray, rois: list[str
 # ---------------------------------------------------------------- colours (pure)
 
 
+def _scale_top(top: float) -> float:
+    """A colour scale's top: ``top`` rounded up to 0.05, at least 0.05."""
+    return max(0.05, round(float(np.ceil(top / 0.05 - 1e-9)) * 0.05, 2))
+
+
 def accuracy_vmax(test_r: np.ndarray) -> float:
     """Top of the accuracy colour scale: the largest fitted r, rounded up to 0.05."""
     finite = test_r[np.isfinite(test_r)]
-    top = float(finite.max()) if finite.size else 0.0
-    return max(0.05, round(float(np.ceil(top / 0.05 - 1e-9)) * 0.05, 2))
+    return _scale_top(float(finite.max()) if finite.size else 0.0)
 
 
 def accuracy_colors(test_r: np.ndarray, stationary: np.ndarray, vmax: float, cmap: str = ACCURACY_CMAP) -> np.ndarray:
@@ -314,8 +318,7 @@ def unique_vmax(unique: np.ndarray) -> float:
     """Top of the unique-variance colour scale: the 99th percentile of |unique R^2| over fitted voxels and
     spaces, rounded up to 0.05; the rarer, larger values take the end colours (the colour bar's arrows)."""
     finite = np.abs(unique[np.isfinite(unique)])
-    top = float(np.percentile(finite, 99)) if finite.size else 0.0
-    return max(0.05, round(float(np.ceil(top / 0.05 - 1e-9)) * 0.05, 2))
+    return _scale_top(float(np.percentile(finite, 99)) if finite.size else 0.0)
 
 
 def unique_colors(values: np.ndarray, stationary: np.ndarray, vmax: float) -> np.ndarray:
@@ -325,9 +328,8 @@ def unique_colors(values: np.ndarray, stationary: np.ndarray, vmax: float) -> np
 
 def adds_most(unique: np.ndarray) -> np.ndarray:
     """Per voxel, the index of the space with the largest unique R^2; -1 where not fitted or none is > 0."""
-    fitted = np.isfinite(unique).all(0)
-    best = np.argmax(np.where(fitted, unique, -np.inf), axis=0)
-    return np.where(fitted & (np.nanmax(np.where(fitted, unique, 0.0), axis=0) > 0), best, -1)
+    masked = np.where(np.isfinite(unique).all(0), unique, -np.inf)  # not fitted: no space can win
+    return np.where(masked.max(0) > 0, masked.argmax(0), -1)
 
 
 def plot_unique_map(data: FlatmapData, values: np.ndarray, space: str, vmax: float, title: str = ""):
