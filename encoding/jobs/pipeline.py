@@ -179,9 +179,9 @@ def stationarity_filter(study: Study, p_snr_threshold: float, say, p_snr_from: s
     idx_usable = np.flatnonzero(usable)
     snr = np.full(study.n_voxels, np.nan)
     p_snr = np.full(study.n_voxels, np.nan)
-    snr[idx_usable] = compute_snr(np.asarray(R_train[:, :, idx_usable]))
-    p_snr[idx_usable] = compute_p_snr_from(np.asarray(R_train[:, :, idx_usable]), np.asarray(R_test[:, :, idx_usable]),
-                                           p_snr_from)
+    usable_train = np.asarray(R_train[:, :, idx_usable])  # read once, for the SNR and p_SNR
+    snr[idx_usable] = compute_snr(usable_train)
+    p_snr[idx_usable] = compute_p_snr_from(usable_train, np.asarray(R_test[:, :, idx_usable]), p_snr_from)
     stationary = usable & (p_snr < p_snr_threshold)
     fitted = np.flatnonzero(stationary)
     if len(fitted) == 0:
