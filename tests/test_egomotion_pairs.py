@@ -116,13 +116,17 @@ def test_camera_roll_turns_content_clockwise():
     np.testing.assert_allclose(b, np.rot90(a, k=-1, axes=(1, 2)), rtol=0, atol=F64_SAMPLING)
 
 
+#: Explicit ranges, so the expected bins do not follow the package's defaults.
+NARROW = CameraRanges(shift=0.125, zoom=1.2, rotation=15.0, min_contrast=0.0)
+
+
 def test_camera_bins():
     s = 0.125 * 100
     m = CameraMotion(
         tx=torch.tensor([-s, 0.0, s, 0.3 * s]), ty=torch.tensor([0.0, -s, 0.0, 0.0]),
         zoom=torch.tensor([1.0, 1 / 1.2, 1.2, 1.0]), rotation=torch.tensor([-15.0, 0.0, 15.0, 7.0]),
     )
-    labels = m.labels(crop_size=100)
+    labels = m.labels(crop_size=100, ranges=NARROW)
     assert labels["tx"].tolist() == [0, 10, 19, 13]  # floor((0.3 s + s) / (2 s) * 20) = 13
     assert labels["ty"].tolist() == [10, 0, 10, 10]
     assert labels["zoom"].tolist() == [10, 0, 19, 10]
@@ -134,11 +138,11 @@ def test_camera_bins():
 def test_sampled_camera_pairs_stay_inside_photo():
     photos = torch.randint(0, 256, (3, 3, 120, 100), dtype=torch.uint8)
     g = torch.Generator().manual_seed(0)
-    p = sample_camera_pairs(photos, 64, 31, g)
+    p = sample_camera_pairs(photos, 64, 31, g, NARROW)
     assert p.a.shape == (64, 3, 31, 31) and p.a.dtype == torch.float32
     assert 0.0 <= float(p.a.min()) and float(p.a.max()) <= 1.0
     # the worst-case footprint at the largest allowed scale fits the photo
-    radius = footprint_radius(31, CameraRanges())
+    radius = footprint_radius(31, NARROW)
     scale = (100 - 1) / 2 / radius
     worst = CameraMotion(torch.tensor([3.875]), torch.tensor([-3.875]), torch.tensor([1 / 1.2]), torch.tensor([15.0]))
     grid = view_grid(torch.tensor([[49.5, 59.5]]), torch.tensor([scale]), worst, 31, (120, 100))
@@ -146,3 +150,21 @@ def test_sampled_camera_pairs_stay_inside_photo():
     assert float(grid.abs().max()) <= 1.0 + 16 * 2.0 ** -52
     # the same float64 products and sum: a few ulps
     assert math.isclose(radius, 0.125 * 31 * math.sqrt(2) + 15 * math.sqrt(2) * 1.2, rel_tol=4 * 2.0 ** -52)
+
+
+def test_flat_crops_are_redrawn_and_textured_ones_kept_in_order():
+    """A photo that is flat in one half: every first view kept has contrast; the draw is the unfiltered one's subsequence."""
+    g = torch.Generator().manual_seed(3)
+    photos = torch.full((2, 3, 160, 160), 128, dtype=torch.uint8)
+    photos[1] = torch.randint(0, 256, (3, 160, 160), generator=g, dtype=torch.uint8)  # photo 1 textured, photo 0 flat
+    ranges = CameraRanges(min_contrast=0.05)
+    p = sample_camera_pairs(photos, 16, 31, torch.Generator().manual_seed(0), ranges)
+    assert len(p.a) == 16 and bool((p.a.flatten(1).std(1) >= 0.05).all())
+    plain = sample_camera_pairs(photos, 32, 31, torch.Generator().manual_seed(0), CameraRanges(min_contrast=0.0))
+    textured = (plain.a.flatten(1).std(1) >= 0.05).nonzero().flatten()
+    n = min(16, len(textured))
+    assert 0 < n < 32  # the flat photo was drawn, and some of it dropped
+    torch.testing.assert_close(p.a[:n], plain.a[textured[:n]], rtol=0, atol=0)
+    assert p.labels["tx"][:n].tolist() == plain.labels["tx"][textured[:n]].tolist()
+    with pytest.raises(ValueError, match="flat"):
+        sample_camera_pairs(photos[:1], 4, 31, torch.Generator().manual_seed(0), ranges)

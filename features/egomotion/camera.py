@@ -25,12 +25,21 @@ N_BINS = 20
 
 @dataclass(frozen=True)
 class CameraRanges:
-    """Largest motion per dimension: pan as a fraction of the crop, zoom factor, roll in degrees."""
+    """Largest motion per dimension (pan as a fraction of the crop, zoom factor, roll in degrees) and the bins.
 
-    shift: float = 0.125
-    zoom: float = 1.2
-    rotation: float = 15.0
+    A pair whose first view has a pixel sd (over its pixels and channels, in
+    [0, 1] units) below ``min_contrast`` is redrawn: a flat crop (sky, a wall)
+    shows no motion, so its label is noise. The ranges are wide enough that a
+    pan bin is 3 crop pixels of a 99-pixel crop; at (0.125, 1.2, 15) a bin was
+    1.2 pixels, and the networks of docs/egomotion_quick_natural learned zoom
+    only after ~1,800 iterations and pan and roll not at all in 4,000.
+    """
+
+    shift: float = 0.3
+    zoom: float = 1.5
+    rotation: float = 30.0
     bins: int = N_BINS
+    min_contrast: float = 0.06
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -167,6 +176,8 @@ def sample_camera_pairs(
     ``scale`` (photo pixels per crop pixel) is drawn in [min_scale_fraction, 1]
     times the largest scale that fits, so crops vary in apparent size too.
     """
+    if ranges.min_contrast > 0:
+        return _textured_pairs(photos, n, crop_size, generator, ranges, min_scale_fraction)
     p, _, h, w = photos.shape
     radius = footprint_radius(crop_size, ranges)
     max_scale = (min(h, w) - 1) / 2.0 / radius
@@ -178,3 +189,31 @@ def sample_camera_pairs(
     cy = margin + torch.rand(n, generator=generator, dtype=torch.float64) * ((h - 1) - 2 * margin)
     motion = sample_camera_motion(n, crop_size, generator, ranges)
     return make_camera_pairs(photos, idx, torch.stack([cx, cy], 1), scale, motion, crop_size, ranges)
+
+
+def _textured_pairs(photos, n, crop_size, generator, ranges, min_scale_fraction) -> CameraPairs:
+    """Pairs drawn as :func:`sample_camera_pairs`, keeping those whose first view has contrast, in drawing order."""
+    plain = CameraRanges(ranges.shift, ranges.zoom, ranges.rotation, ranges.bins, min_contrast=0.0)
+    kept: list[CameraPairs] = []
+    have = 0
+    for _ in range(100):
+        p = sample_camera_pairs(photos, 2 * n, crop_size, generator, plain, min_scale_fraction)
+        keep = (p.a.flatten(1).std(1) >= ranges.min_contrast).nonzero().flatten()
+        if len(keep):
+            kept.append(_subset(p, keep))
+            have += len(keep)
+        if have >= n:
+            break
+    else:
+        raise ValueError(f"fewer than {n} of the crops have a pixel sd >= {ranges.min_contrast}: the photos are flat")
+    motion = CameraMotion(*(torch.cat([getattr(k.motion, f) for k in kept])[:n] for f in ("tx", "ty", "zoom", "rotation")))
+    return CameraPairs(
+        a=torch.cat([k.a for k in kept])[:n], b=torch.cat([k.b for k in kept])[:n], motion=motion,
+        labels={name: torch.cat([k.labels[name] for k in kept])[:n] for name in kept[0].labels},
+    )
+
+
+def _subset(p: CameraPairs, index: torch.Tensor) -> CameraPairs:
+    i = index.cpu()  # the motion and labels live on the CPU, the crops on the photos' device
+    motion = CameraMotion(p.motion.tx[i], p.motion.ty[i], p.motion.zoom[i], p.motion.rotation[i])
+    return CameraPairs(a=p.a[index], b=p.b[index], motion=motion, labels={k: v[i] for k, v in p.labels.items()})
