@@ -78,6 +78,19 @@ def test_natural_chain_weights_load_into_caffenet(tmp_path, capsys):
     }
 
 
+def test_natural_slowness_writes_a_caffenet_and_its_distances(tmp_path):
+    pre = tmp_path / "sfa"
+    assert main([
+        "pretrain", "--data", "natural", "--method", "sfa", "--margin", "100", "--iterations", "2", "--batch-size", "4",
+        "--crop-size", "67", "--n-images", "12", "--image-size", "96", "--out", str(pre), *TINY,
+    ]) == 0
+    CaffeNet().load_state_dict(torch.load(pre / "sfa_m100" / "caffenet.pt", weights_only=True))
+    info = json.loads((pre / "sfa_m100" / "pretrain.json").read_text())
+    assert info["method"] == "sfa_m100" and info["config"]["margin"] == 100 and info["config"]["top"] is None
+    assert {"d_close", "d_far"} <= set(info["history"][-1])
+    assert not (pre / "sfa_m100" / "transformation_accuracy.csv").exists()  # no top network to ask
+
+
 def test_errors_are_one_line(tmp_path, capsys):
     assert main(["finetune", "--pretrained", str(tmp_path / "nope"), "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err.strip().splitlines()

@@ -11,6 +11,8 @@ up to relu5, so a trained trunk loads into ``CaffeNet().features``), TCNN
 ``C256-C128-F500-D-Op`` with 3x3 kernels of stride 2: the seed's KITTI model
 concatenates the two conv5 maps (before pool5) and convolves them with
 stride 2 (its ``conv6``/``conv7``); padding 1 here keeps small crops valid.
+The scaled variant that learns within CPU minutes replaces that TCNN by a
+correlation of the two maps (:mod:`features.egomotion.correlation`).
 """
 from __future__ import annotations
 
@@ -122,20 +124,30 @@ def natural_trunk() -> nn.Sequential:
     return he_init(caffenet_trunk())
 
 
-def natural_siamese(crop_size: int, with_top: bool = True) -> SiameseNet:
-    """CaffeNet conv1-relu5 twice, ``C256-C128-F500-D-Op`` on the concatenated conv5 maps (He init).
+NATURAL_TOPS = ("correlation", "concat")
 
+
+def natural_siamese(crop_size: int, top: str | None = "concat") -> SiameseNet:
+    """CaffeNet conv1-relu5 twice (He init) and a top network on the two conv5 maps.
+
+    ``top``: ``"concat"``, the seed's ``C256-C128-F500-D-Op`` on the
+    concatenated maps; ``"correlation"``, the scaled variant of
+    :mod:`features.egomotion.correlation`; ``None``, no top (slowness).
     The base is the trunk without pool5 (which has no weights), so its
     state_dict is the trunk's and loads into ``CaffeNet().features``.
     """
     base = natural_trunk()[:-1]
+    if top is None:
+        return SiameseNet(base, None)
+    if top == "correlation":
+        from .correlation import correlation_siamese
+
+        return correlation_siamese(base, crop_size)
+    if top != "concat":
+        raise ValueError(f"unknown top network {top!r} (choose from {', '.join(NATURAL_TOPS)})")
     c, h, w = output_shape(base, (3, crop_size, crop_size))
-    top = (
-        he_init(build_network(NATURAL_TCNN, (2 * c, h, w), heads=NATURAL_HEADS, defaults=natural_tcnn_defaults(h)))
-        if with_top
-        else None
-    )
-    return SiameseNet(base, top)
+    tcnn = build_network(NATURAL_TCNN, (2 * c, h, w), heads=NATURAL_HEADS, defaults=natural_tcnn_defaults(h))
+    return SiameseNet(base, he_init(tcnn))
 
 
 def natural_tcnn_defaults(conv5_size: int) -> LayerDefaults:

@@ -309,18 +309,31 @@ def pretrain_natural(
     precision: FastPath = EXACT,
     ranges: CameraRanges = CameraRanges(),
     loop: Loop = Loop(),
+    method: str = "egomotion",
+    margin: float | None = None,
+    close_fraction: float = 0.5,
+    top: str = "correlation",
 ) -> PretrainResult:
-    """Train CaffeNet conv1-conv5 + ``C256-C128-F500-D-Op`` on camera-motion pairs of ``images``.
+    """Train CaffeNet conv1-conv5 on camera-motion pairs of ``images``.
 
     ``images`` is uint8 (N, H, W, 3); crops of ``crop_size`` pixels are taken
     with simulated pan, forward motion (zoom) and roll, 20 classes each.
+    ``method="egomotion"``: the TCNN on the two conv5 maps predicts the four
+    classes; ``top`` is ``"correlation"`` (the scaled variant that learns on a
+    CPU, :mod:`.correlation`) or ``"concat"`` (the seed's ``C256-C128-F500-D-Op``
+    on the concatenated maps). ``method="sfa"``: the contrastive slowness loss with ``margin`` on
+    the conv5 maps, as the seed's KITTI-SFA-Net: the two views of one camera
+    motion are temporally close (the seed: frames at most 7 apart, the same
+    pairs egomotion learns from); the other ``1 - close_fraction`` of the
+    pairs put a view beside a view of another pair (another photo or place).
     """
+    name = method_name(method, margin)
     if images.ndim != 4 or images.shape[-1] != 3:
         raise InputError(f"natural images must be (N, H, W, 3) RGB, got {images.shape}")
     photos = torch.from_numpy(np.ascontiguousarray(images)).permute(0, 3, 1, 2).contiguous().to(device)
     generator = torch.Generator().manual_seed(seed)
     with seeded(seed, device):
-        net = natural_siamese(crop_size).to(device)
+        net = natural_siamese(crop_size, top=top if method == "egomotion" else None).to(device)
         net = to_precision_layout(net, precision)
 
         def step(_: int) -> tuple[torch.Tensor, dict]:
@@ -328,20 +341,30 @@ def pretrain_natural(
             a = to_memory_format(normalize_rgb(pairs.a), precision)
             b = to_memory_format(normalize_rgb(pairs.b), precision)
             with autocast(device, precision):
-                logits = net(a, b)
-                labels = {k: v.to(device) for k, v in pairs.labels.items()}
-                return egomotion_loss(logits, labels), _accuracies(logits, labels)
+                if method == "egomotion":
+                    logits = net(a, b)
+                    labels = {k: v.to(device) for k, v in pairs.labels.items()}
+                    return egomotion_loss(logits, labels), _accuracies(logits, labels)
+                close = torch.arange(batch_size, device=device) < round(close_fraction * batch_size)
+                far = (~close).nonzero().flatten()
+                b = b.clone()
+                b[far] = b[far.roll(1)]  # a view of another pair: another photo, or another place in it
+                fa, fb = net.pair_features(a, b)
+                d = feature_distance(fa, fb).detach()
+                metrics = {"d_close": float(d[close].mean()), "d_far": float(d[~close].mean()) if len(far) else float("nan")}
+                return contrastive_loss(fa, fb, close, margin), metrics
 
         start = time.perf_counter()
-        history = train_loop(net, step, iterations, lr, "pretrain natural egomotion", loop, (generator,), device)
+        history = train_loop(net, step, iterations, lr, f"pretrain natural {name}", loop, (generator,), device)
         seconds = time.perf_counter() - start
     net = net.to(memory_format=torch.contiguous_format).eval()
     config = {
-        "method": "egomotion", "iterations": iterations, "batch_size": batch_size, "lr": lr, "seed": seed,
+        "method": method, "margin": margin, "iterations": iterations, "batch_size": batch_size, "lr": lr, "seed": seed,
         "device": str(device), "precision": precision.to_dict(), "crop_size": crop_size, "n_images": int(len(images)),
-        "image_size": list(images.shape[1:3]), "ranges": ranges.to_dict(), **loop.to_config(),
+        "image_size": list(images.shape[1:3]), "ranges": ranges.to_dict(), "top": top if method == "egomotion" else None,
+        "close_fraction": close_fraction if method == "sfa" else None, **loop.to_config(),
     }
-    return PretrainResult("egomotion", "natural", net, history, seconds, iterations * batch_size, config)
+    return PretrainResult(name, "natural", net, history, seconds, iterations * batch_size, config)
 
 
 def config_dict(obj) -> dict:

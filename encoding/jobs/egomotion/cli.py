@@ -86,6 +86,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n-images", type=int, default=None, help="natural: embedded stimuli to draw pairs from")
     p.add_argument("--image-size", type=int, default=None, help="natural: side of the stimuli")
     p.add_argument("--heldout-pairs", type=int, default=512, help="natural: pairs for the held-out transformation accuracy")
+    p.add_argument("--top", default="correlation", choices=["correlation", "concat"],
+                   help="natural: the top network on the two conv5 maps: correlation (the scaled variant that learns "
+                        "on a CPU; the default) or concat (the seed's C256-C128-F500-D-Op)")
     _digit_data_args(p)
     _common(p, "output folder: one subfolder per method")
     p.set_defaults(func=_cmd_pretrain)
