@@ -12,6 +12,9 @@ Siamese networks learn from pairs of images with a known relative motion:
 * :mod:`.evaluate` (digits, Table 2.1) and :mod:`.evaluate_natural`
   (Tables 2.2 and 2.4 analogues) measure what the features are worth;
   :mod:`.table` lays out the tables, :mod:`.filters` draws conv1 (Fig. 2.3);
+* :mod:`.correspondences` (warped photos, the stereo pair: known matches) and
+  :mod:`.keypoints` (conv3/conv4 nearest-neighbour matching, its error)
+  are the Fig. 2.4 analogue, drawn by :mod:`.keypoints_figure`;
 * :mod:`.mnist` reads MNIST (IDX, torchvision, or scikit-learn's digits as a
   labelled fallback), :mod:`.natural` the embedded stimuli (:mod:`features.stimuli`, or scikit-image's photos);
 * ``p2v egomotion`` (the command and the runs that write its folders) is in
