@@ -13,6 +13,7 @@ from torch import nn
 from features.caffenet import CaffeNet, caffenet_trunk
 from features.egomotion import correspondences as cs
 from features.egomotion import keypoints as kp
+from encoding.jobs.egomotion.cli import main
 
 
 def _texture(h: int, w: int, seed: int = 0, sigma: float = 1.0) -> np.ndarray:
@@ -182,6 +183,17 @@ def test_normalised_error_and_chance_by_hand():
     assert chance[0] == pytest.approx((0 + 10 + 10 + np.hypot(10, 10)) / 4 / 50)
 
 
+def test_summary_pools_keypoints_over_pairs():
+    e = lambda size, errors: kp.PairErrors("n", "conv3", "warp", "x", size, np.array(errors), np.full(len(errors), 0.3))  # noqa: E731
+    rows = kp.summarise([e(1.0, [0.01, 0.03, 0.08]), e(0.0, [0.0]), e(1.0, [0.02])], threshold=0.025)
+    assert [(r.warp_size, r.n_pairs, r.n_keypoints) for r in rows] == [(0.0, 1, 1), (1.0, 2, 4)]
+    pooled = rows[1]
+    assert pooled.error_mean == pytest.approx(0.035) and pooled.error_median == pytest.approx(0.025)  # not the mean of means
+    assert pooled.fraction_within == 0.5 and pooled.chance_mean == pytest.approx(0.3)
+    assert pooled.error_sem_pairs == pytest.approx(np.std([0.04, 0.02], ddof=1) / np.sqrt(2))
+    assert rows[0].error_sem_pairs is None
+
+
 def test_random_net_conv3_beats_a_guess_on_small_warps_and_worsens_with_size():
     photos = cs.warp_photos(cs.SIDE, ("chelsea", "coffee"))
     pairs = cs.warp_pairs(photos, [0.1, 1.0], n_keypoints=25, seed=0)
@@ -230,6 +242,9 @@ def test_stereo_pair_keypoints_land_on_the_same_scene_point():
     assert same < 0.5 * np.abs(colours(pair.image_a, pair.points_a) - colours(pair.image_b, mirrored)).mean()
 
 
+# ----------------------------------------------------------------------------- the command
+
+
 def test_a_full_caffenet_file_gives_its_trunk(tmp_path):
     """What ``pretrain --data natural`` writes (a whole CaffeNet state_dict) loads; fc6-fc8 are not used."""
     with torch.random.fork_rng():
@@ -239,3 +254,55 @@ def test_a_full_caffenet_file_gives_its_trunk(tmp_path):
     trunk = kp.caffenet_file_trunk("ego", tmp_path / "caffenet.pt")
     for (k, v), (k2, v2) in zip(trunk.module.state_dict().items(), net.features.state_dict().items()):
         assert k == k2 and torch.equal(v, v2)
+
+
+QUICK = ["--photos", "2", "--keypoints", "8", "--warp-sizes", "0,1", "--warps-per-photo", "1", "--side", "131",
+         "--quiet", "--threads", "1"]
+
+
+def test_command_writes_every_file_and_refuses_an_existing_out(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "no_torch_home"))  # no cached ImageNet file here
+    weights = tmp_path / "trunk.pt"
+    with torch.random.fork_rng():
+        torch.manual_seed(5)
+        torch.save(caffenet_trunk().state_dict(), weights)  # a bare trunk: the full CaffeNet file is tested below
+    out = tmp_path / "K"
+    assert main(["keypoints", "--net", f"mine={weights}", "--random", "--out", str(out), *QUICK]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["keypoints.csv", "keypoints.json", "keypoints.png", "keypoints.svg"]
+    with open(out / "keypoints.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert list(rows[0]) == ["network", "layer", "dataset", "warp_size", "n_pairs", "n_keypoints", "error_mean",
+                             "error_median", "fraction_within", "threshold", "chance_mean", "error_sem_pairs"]
+    keys = [(r["network"], r["layer"], r["dataset"], r["warp_size"]) for r in rows]
+    assert keys == [(n, l, d, s) for n in ("mine", "random") for l in ("conv3", "conv4")
+                    for d, s in (("warp", "0"), ("warp", "1"), ("stereo", ""))]
+    for r in rows:
+        assert 0 <= float(r["error_mean"]) < float(r["chance_mean"]) and int(r["n_keypoints"]) > 0
+    info = json.loads((out / "keypoints.json").read_text())
+    assert info["imagenet_absent"] is True and any("ImageNet weights absent" in n for n in info["notes"])
+    assert [n["name"] for n in info["networks"]] == ["mine", "random"]
+    assert (out / "keypoints.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "ImageNet weights absent" in capsys.readouterr().out
+    assert main(["keypoints", "--random", "--out", str(out), *QUICK]) == 2
+    assert "already exists" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv,message", [
+    (["--net", "x=/nonexistent/caffenet.pt"], "no such file"),
+    (["--net", "noequals"], "NAME=PATH"),
+    ([], "no network"),
+    (["--random", "--warp-sizes", "0,abc"], "--warp-sizes"),
+    (["--random", "--photos", "0"], "--photos"),
+    (["--net", "random=BAD", "--random"], "used twice"),
+    (["--net", "bad=BADFILE"], "not a CaffeNet state_dict"),
+])
+def test_bad_input_is_one_line_and_leaves_nothing(tmp_path, capsys, argv, message):
+    bad = tmp_path / "bad.pt"
+    torch.save({"conv1.weight": torch.zeros(3)}, bad)
+    argv = [a.replace("BADFILE", str(bad)).replace("BAD", str(bad)) for a in argv]
+    out = tmp_path / "K"
+    assert main(["keypoints", *QUICK, *argv, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("p2v egomotion: error:")
+    assert message in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.pt"]

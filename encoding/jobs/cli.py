@@ -300,7 +300,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser(
-        "egomotion", help="learning to see by moving: pretrain | finetune | table | filters", add_help=False
+        "egomotion", help="learning to see by moving: pretrain | finetune | table | filters | keypoints", add_help=False
     )
     p.add_argument("rest", nargs=argparse.REMAINDER)
     p.set_defaults(func=cmd_egomotion)

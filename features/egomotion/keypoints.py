@@ -296,10 +296,13 @@ class KeypointRow:
     fraction_within: float
     threshold: float
     chance_mean: float
+    #: Standard error of the mean over pairs (keypoints of one pair are not independent); none for one pair.
+    error_sem_pairs: float | None = None
 
     def to_dict(self) -> dict:
         row = asdict(self)
-        row["warp_size"] = "" if self.warp_size is None else self.warp_size
+        for key in ("warp_size", "error_sem_pairs"):
+            row[key] = "" if row[key] is None else row[key]
         return row
 
 
@@ -343,11 +346,13 @@ def summarise(errors: list[PairErrors], threshold: float = 0.05) -> list[Keypoin
         group = groups[(network, layer, dataset, size)]
         err = np.concatenate([g.errors for g in group])
         chance = np.concatenate([g.chance for g in group])
+        per_pair = np.array([g.errors.mean() for g in group if len(g.errors)])
         nan = float("nan")
         rows.append(KeypointRow(
             network, layer, dataset, size, len(group), len(err),
             float(err.mean()) if len(err) else nan, float(np.median(err)) if len(err) else nan,
             float(np.mean(err <= threshold)) if len(err) else nan, threshold,
             float(chance.mean()) if len(chance) else nan,
+            float(per_pair.std(ddof=1) / np.sqrt(len(per_pair))) if len(per_pair) > 1 else None,
         ))
     return rows

@@ -1,4 +1,4 @@
-"""``p2v egomotion``: pretrain | finetune | table | filters.
+"""``p2v egomotion``: pretrain | finetune | table | filters | keypoints.
 
 A digit run, end to end::
 
@@ -12,6 +12,7 @@ and a natural-image one::
     p2v egomotion finetune --pretrained NAT/pretrain --out NAT/finetune
     p2v egomotion table    --finetune NAT/finetune --out NAT/table
     p2v egomotion filters  --weights NAT/pretrain/egomotion/caffenet.pt --out NAT/conv1.png
+    p2v egomotion keypoints --net egomotion=NAT/pretrain/egomotion/caffenet.pt --random --out NAT/keypoints
 
 Bad input prints ``p2v egomotion: error: ...`` and returns 2.
 """
@@ -117,6 +118,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, type=Path, help="PNG file to write")
     p.add_argument("--force", action="store_true")
     p.set_defaults(func=_cmd_filters, threads=None)
+
+    p = sub.add_parser("keypoints", help="keypoint matching with known correspondences (Fig. 2.4 analogue): "
+                                         "warped photos and a stereo pair, conv3/conv4 nearest neighbours")
+    p.add_argument("--net", action="append", metavar="NAME=PATH",
+                   help="a CaffeNet state_dict (caffenet.pt of 'pretrain --data natural', or its folder); repeatable")
+    p.add_argument("--random", action="store_true", help="add the seeded random CaffeNet trunk (the seed's AlexNet-Rand)")
+    p.add_argument("--warp-sizes", default="0,0.2,0.4,0.6,0.8,1",
+                   help="warp sizes, the seed's viewpoint distance (default 0,0.2,...,1; 1 = rotation 30 degrees, "
+                        "scale 1.5x, shear 0.3, tilt 1.5x, shift 0.1 of the side)")
+    p.add_argument("--warps-per-photo", type=int, default=2, help="random warp directions per photo and size (default 2)")
+    p.add_argument("--photos", type=int, default=8, help="how many of the library's 8 photos to warp (default 8)")
+    p.add_argument("--keypoints", type=int, default=40, help="keypoints per pair, strongest Harris corners (default 40)")
+    p.add_argument("--side", type=int, default=227, help="smaller image side in pixels (default 227, the seed's)")
+    p.add_argument("--grid-step", type=float, default=4.0,
+                   help="pixels between the candidate matches in image B (default 4)")
+    p.add_argument("--threshold", type=float, default=0.05,
+                   help="a match is within when its error is at most this fraction of the diagonal (default 0.05)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cpu", help="torch device (default: cpu)")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.add_argument("--out", required=True, type=Path, help="output folder (keypoints.csv, .json, .png, .svg)")
+    p.add_argument("--force", action="store_true", help="overwrite an existing output folder")
+    p.set_defaults(func=_cmd_keypoints)
     return parser
 
 
@@ -145,6 +170,13 @@ def _cmd_filters(a) -> int:
     from encoding.jobs.egomotion.run import run_filters
 
     run_filters(a.weights, a.out, force=a.force)
+    return 0
+
+
+def _cmd_keypoints(a) -> int:
+    from encoding.jobs.egomotion.keypoints import keypoints_command
+
+    keypoints_command(a)
     return 0
 
 
