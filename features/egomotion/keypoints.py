@@ -141,13 +141,15 @@ class Trunk:
 
 def random_trunk(seed: int, name: str = "random") -> Trunk:
     """CaffeNet conv1-pool5 with the egomotion network's He initialisation, seeded (the seed's AlexNet-Rand)."""
+    from features.weights import state_dict_sha256
+
     from .train import seeded
 
     with seeded(seed, "cpu"):
         module = natural_trunk()
     return Trunk(name, module.eval(), CAFFENET_TRUNK_LAYERS,
                  f"CaffeNet trunk, He initialisation (features.egomotion.networks.natural_trunk), seed {seed}",
-                 {"kind": "random", "seed": int(seed)})
+                 {"kind": "random", "seed": int(seed), "state_dict_sha256": state_dict_sha256(module.state_dict())})
 
 
 def caffenet_file_trunk(name: str, path: Path) -> Trunk:
@@ -158,6 +160,7 @@ def caffenet_file_trunk(name: str, path: Path) -> Trunk:
     fc6-fc8 are not needed here) or the trunk alone (``conv1.weight`` ...).
     """
     from features.caffenet import caffenet_trunk
+    from features.weights import file_sha256
 
     from .files import load_state, read_json
 
@@ -170,11 +173,14 @@ def caffenet_file_trunk(name: str, path: Path) -> Trunk:
     except RuntimeError as exc:
         lines = [line.strip() for line in str(exc).strip().splitlines() if line.strip()]
         raise InputError(f"is not a CaffeNet state_dict ({lines[1] if len(lines) > 1 else lines[0]})"[:300], path) from None
-    sidecar = path.with_suffix(".json")
-    trained = read_json(sidecar).get("trained", "") if sidecar.is_file() else ""
+    sidecar_path = Path(path).with_suffix(".json")  # pretrain's caffenet.json says what was trained
+    sidecar = read_json(sidecar_path) if sidecar_path.is_file() else {}
+    trained = sidecar.get("trained", "")
     source = f"CaffeNet state_dict {path}" + (f" ({trained})" if trained else "")
-    return Trunk(name, trunk.eval(), CAFFENET_TRUNK_LAYERS, source,
-                 {"kind": "file", "path": str(Path(path).resolve()), "trained": trained})
+    info = {"kind": "file", "path": str(Path(path).resolve()), "file_sha256": file_sha256(path), "trained": trained}
+    if "heldout_transformation_accuracy" in sidecar:  # how far its pretraining got (chance: 1 / bins)
+        info["heldout_transformation_accuracy"] = sidecar["heldout_transformation_accuracy"]
+    return Trunk(name, trunk.eval(), CAFFENET_TRUNK_LAYERS, source, info)
 
 
 def imagenet_alexnet_trunk(name: str = "alexnet-imagenet") -> Trunk:
@@ -184,8 +190,15 @@ def imagenet_alexnet_trunk(name: str = "alexnet-imagenet") -> Trunk:
     cached: nothing is downloaded. Its architecture is torchvision's AlexNet
     (64-192-384-256-256 channels, no LRN), not CaffeNet.
     """
+    import torchvision
+
     from features.weights import build_architecture, load_weights
 
+    url = torchvision.models.AlexNet_Weights.IMAGENET1K_V1.url
+    cached = Path(torch.hub.get_dir()) / "checkpoints" / url.rsplit("/", 1)[-1]
+    if not cached.is_file():
+        raise InputError(f"torchvision's ImageNet AlexNet is not in the torch hub cache ({cached} is missing); "
+                         f"nothing is downloaded: put {url.rsplit('/', 1)[-1]} there (or set TORCH_HOME) to add it")
     with torch.device("meta"):
         skeleton = build_architecture("alexnet")[0]
     net, info = load_weights("alexnet", "imagenet", 0, skeleton, ["features.9"])

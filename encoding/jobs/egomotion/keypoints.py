@@ -139,8 +139,7 @@ def keypoints_command(a) -> None:
         "stereo": "skimage.data.stereo_motorcycle: left (x, y) = right (x - d, y); keypoints with finite disparity "
                   "varying by <= 2 px in the 5x5 window (no depth edge)",
     }
-    networks = [{"name": t.name, "source": t.source, **{k: v for k, v in t.info.items() if isinstance(v, (str, int, float))}}
-                for t in trunks]
+    networks = [{"name": t.name, "source": t.source, **t.info} for t in trunks]
     with atomic_directory(a.out, force=a.force) as tmp:
         write_csv(tmp / "keypoints.csv", [r.to_dict() for r in rows])
         write_json(tmp / "keypoints.json", {"settings": settings, "networks": networks, "notes": notes,
