@@ -59,6 +59,19 @@ def test_natural_chain_weights_load_into_caffenet(tmp_path, capsys):
     assert set(sidecar["heldout_transformation_accuracy"]) == {"tx", "ty", "zoom", "rotation"}
     siamese = torch.load(pre / "egomotion" / "siamese.pt", weights_only=True)
     torch.testing.assert_close(state["features.conv1.weight"], siamese["base.conv1.weight"])
+    # --change subtracts the initialisation the run started from: rebuilt from its seed, it is the trained
+    # weights' nearest (two small steps away), far nearer than another seed's
+    from encoding.jobs.egomotion.run import _initial_conv1
+
+    trained = state["features.conv1.weight"]
+    near = float((trained - _initial_conv1(pre / "egomotion")).norm())
+    info = json.loads((pre / "egomotion" / "pretrain.json").read_text())
+    info["config"]["seed"] += 1
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "pretrain.json").write_text(json.dumps(info))
+    assert 0 < near < 0.2 * float((trained - _initial_conv1(other)).norm())
+    assert main(["filters", "--weights", str(pre / "egomotion"), "--change", "--out", str(tmp_path / "d.png")]) == 0
     png = tmp_path / "conv1.png"
     assert main(["filters", "--weights", str(pre / "egomotion"), "--out", str(png)]) == 0
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -16,6 +16,11 @@ labels): Adam at 3e-4 kept 81% of conv2's channels alive where 1e-3 kept
 13.9-14.7% / 7.0-7.9% error. At 11,000 iterations (46 min of pretraining
 alone, over the chain's 30 minutes) every label budget improved, to
 13.2 / 6.1% (docs/egomotion_mnist_11000).
+
+Natural images, ``quick``: 6,000 iterations of 16 pairs (99-pixel crops of
+1,000 stimuli at 512 pixels), Adam at 3e-4, with the correlation top: 40.5
+minutes on 2 AVX2 cores in float32, and every transformation dimension at
+3-9x chance on held-out pairs (docs/egomotion_quick_natural).
 """
 from __future__ import annotations
 

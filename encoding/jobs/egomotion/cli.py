@@ -119,6 +119,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("filters", help="conv1 filter grid (Fig. 2.3) as a PNG")
     p.add_argument("--weights", required=True, type=Path, help="caffenet.pt or bcnn.pt, or the folder holding one")
     p.add_argument("--out", required=True, type=Path, help="PNG file to write")
+    p.add_argument("--change", action="store_true",
+                   help="draw trained minus initial weights (the initialisation rebuilt from pretrain.json's seed)")
     p.add_argument("--force", action="store_true")
     p.set_defaults(func=_cmd_filters, threads=None)
 
@@ -172,7 +174,7 @@ def _cmd_table(a) -> int:
 def _cmd_filters(a) -> int:
     from encoding.jobs.egomotion.run import run_filters
 
-    run_filters(a.weights, a.out, force=a.force)
+    run_filters(a.weights, a.out, force=a.force, change=a.change)
     return 0
 
 

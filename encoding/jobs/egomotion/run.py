@@ -256,7 +256,20 @@ def run_table(finetune: Path, out: Path, force: bool = False) -> None:
 # ----------------------------------------------------------------------------- filters
 
 
-def run_filters(weights: Path, out: Path, force: bool = False) -> None:
+def _initial_conv1(folder: Path):
+    """conv1 as pretraining started (rebuilt from ``pretrain.json``'s seed: the first layer a run builds)."""
+    from features.egomotion.networks import digit_bcnn, natural_trunk
+    from features.egomotion.train import seeded
+
+    if not (folder / "pretrain.json").is_file():
+        raise InputError("--change needs the pretraining's pretrain.json beside the weights (its seed)", folder)
+    info = read_json(folder / "pretrain.json")
+    with seeded(int(info["config"]["seed"]), "cpu"):
+        base = natural_trunk() if info.get("data") == "natural" else digit_bcnn()
+    return base.conv1.weight.detach()
+
+
+def run_filters(weights: Path, out: Path, force: bool = False, change: bool = False) -> None:
     from features.egomotion.filters import save_filter_figure
 
     if weights.is_dir():
@@ -278,7 +291,11 @@ def run_filters(weights: Path, out: Path, force: bool = False) -> None:
     title = f"conv1 filters of {weights.parent.name}/{weights.name}"
     if sidecar.is_file():
         title += " (" + read_json(sidecar).get("trained", "")[:60] + ")"
+    weight = state[key]
+    if change:  # what training added: a He-initialised 11x11 filter's noise hides a change of a third of its size
+        weight = weight - _initial_conv1(weights.parent)
+        title = "change by training of the " + title
     out.parent.mkdir(parents=True, exist_ok=True)
     with atomic_file(out) as tmp:  # an ordinary file: the umask's mode
-        save_filter_figure(state[key], tmp, title)
+        save_filter_figure(weight, tmp, title)
     say(f"wrote {out} ({out.stat().st_size // 1024} KB, {state[key].shape[0]} filters)")

@@ -49,7 +49,7 @@ def pretrain_natural_command(a) -> None:
     say(f"precision: {precision.describe()}")
     ranges = CameraRanges()
     if a.method == "egomotion":
-        say(f"top network: {a.top}" + (" (the scaled variant: a correlation of the two conv5 maps; see "
+        say(f"top network: {a.top}" + (" (the scaled variant: correlations of the two views' conv2 and conv5 maps; see "
                                        "features.egomotion.correlation)" if a.top == "correlation" else " (the seed's)"))
     say(f"camera motion: pan up to {ranges.shift:g} of the crop, zoom up to {ranges.zoom:g}x, roll up to "
         f"{ranges.rotation:g} degrees, {ranges.bins} bins each; first views with pixel sd < {ranges.min_contrast:g} redrawn")
