@@ -26,6 +26,7 @@ from encoding.hardware import gabor_fast_path
 
 from .convnet import FAST_PATH_MIN_R, LayeredConvNet, fast_path_agreement, load_convnet
 from .store import DTYPES, MANIFEST, FeatureStore, StoreWriter, check_existing, fingerprint
+from .weights import sidecar_note
 
 
 class FeatureSource:
@@ -75,6 +76,8 @@ class ConvNetSource(FeatureSource):
             )
         if "partial" in extractor.weights_info:
             self.notes.append(f"weights: {extractor.weights_info['partial']}")
+        if "sidecar" in extractor.weights_info:  # e.g. egomotion's caffenet.json: which layers were trained
+            self.notes.append(sidecar_note(extractor.weights_info["sidecar"], list(extractor.layers)))
 
     def fingerprint(self) -> dict:
         return {

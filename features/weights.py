@@ -6,12 +6,20 @@ from the torch hub cache only: there is no network) or the path of a
 state_dict file, whose keys are renamed to fit (a ``module.`` or siamese
 ``base.`` prefix dropped, ``features.`` added for a bare conv trunk). Every
 network is identified by the sha256 of its tensors (and of its file).
+
+A weights file may have a sidecar (:func:`read_sidecar`): ``X.json`` beside
+``X.pt`` naming it in its ``"weights"`` key, as egomotion pretraining writes
+``caffenet.json`` beside ``caffenet.pt`` to say which layers it trained. Its
+content is recorded with the weights (``weights_info["sidecar"]``) and
+:func:`sidecar_note` says it in one line; it never changes what is loaded.
 """
 from __future__ import annotations
 
 import hashlib
+import json
 import os
 from collections import OrderedDict
+from dataclasses import dataclass
 from difflib import get_close_matches
 from pathlib import Path
 from typing import Mapping
@@ -76,8 +84,21 @@ def build_architecture(model: str) -> tuple[nn.Module, int, "OrderedDict[str, st
     return net, size, None
 
 
-def _imagenet_file(model: str) -> tuple[str, Path, str]:
-    """(weights enum name, where the torch hub cache keeps its file, download URL)."""
+@dataclass(frozen=True)
+class ImageNetFile:
+    """Where torchvision's ImageNet weights of a model live: the torch hub cache, and where to download them."""
+
+    name: str  # the weights enum, e.g. AlexNet_Weights.IMAGENET1K_V1
+    path: Path  # the file in the torch hub cache
+    url: str
+
+    @property
+    def cached(self) -> bool:
+        return self.path.is_file()
+
+
+def imagenet_file(model: str) -> ImageNetFile:
+    """The ImageNet weights file of ``model`` (nothing is read or downloaded); InputError for caffenet."""
     import torchvision
 
     if model == "caffenet":
@@ -87,7 +108,7 @@ def _imagenet_file(model: str) -> tuple[str, Path, str]:
         )
     entry = torchvision.models.get_model_weights(model).DEFAULT
     filename = os.path.basename(urlparse(entry.url).path)
-    return str(entry), Path(torch.hub.get_dir()) / "checkpoints" / filename, entry.url
+    return ImageNetFile(str(entry), Path(torch.hub.get_dir()) / "checkpoints" / filename, entry.url)
 
 
 def _read_state_dict(path: Path) -> dict[str, torch.Tensor]:
@@ -220,14 +241,54 @@ def load_weights(model: str, weights: str | Path, seed: int, skeleton: nn.Module
         info["state_dict_sha256"] = state_dict_sha256(net.state_dict())
         return net, info
     if weights_str == "imagenet":
-        name, cached, url = _imagenet_file(model)
-        if not cached.is_file():
+        found = imagenet_file(model)
+        if not found.cached:
             raise InputError(
-                f"ImageNet weights {name} are not in the torch hub cache and there is no network: "
-                f"download {url} elsewhere and put it at {cached} (or set TORCH_HOME), "
+                f"ImageNet weights {found.name} are not in the torch hub cache and there is no network: "
+                f"download {found.url} elsewhere and put it at {found.path} (or set TORCH_HOME), "
                 f"or pass --weights PATH to a state_dict file"
             )
-        net, info = _load_state_file(skeleton, model, cached, nodes)
-        info.update(kind="imagenet", name=name)
+        net, info = _load_state_file(skeleton, model, found.path, nodes)
+        info.update(kind="imagenet", name=found.name)
         return net, info
-    return _load_state_file(skeleton, model, Path(weights_str), nodes)
+    path = Path(weights_str)
+    net, info = _load_state_file(skeleton, model, path, nodes)
+    sidecar = read_sidecar(path)
+    if sidecar is not None:
+        info["sidecar"] = sidecar
+    return net, info
+
+
+def read_sidecar(path: str | Path) -> dict | None:
+    """The sidecar of the weights file ``path``, or None: ``<stem>.json`` beside it whose ``"weights"`` is its name.
+
+    Returned as ``{"path": the JSON file, "content": its object}``. A JSON file of the same stem that does not
+    name the weights file (or is not a JSON object) is not a sidecar and is left alone.
+    """
+    path = Path(path)
+    candidate = path.with_suffix(".json")
+    if candidate == path or not candidate.is_file():
+        return None
+    try:
+        content = json.loads(candidate.read_text())
+    except (OSError, UnicodeDecodeError, ValueError):
+        return None
+    if not isinstance(content, dict) or content.get("weights") != path.name:
+        return None
+    return {"path": str(candidate.resolve()), "content": content}
+
+
+def sidecar_note(sidecar: Mapping, layers: list[str]) -> str:
+    """One line: what the sidecar says was trained and what was not, and which of ``layers`` are untrained.
+
+    The sidecar's ``trained`` and ``untrained`` texts are quoted; its ``untrained_layers`` (egomotion
+    pretraining writes them) name the extracted layers whose features come from never-trained weights.
+    """
+    content = sidecar.get("content", {})
+    name = Path(sidecar.get("path", "sidecar.json")).name
+    said = "; ".join(f"{key}: {content[key]}" for key in ("trained", "untrained") if content.get(key))
+    text = f"weights' sidecar {name} says {said}" if said else f"weights' sidecar {name} says nothing of training"
+    untrained = [layer for layer in layers if layer in set(content.get("untrained_layers") or [])]
+    if untrained:
+        text += f" (so {', '.join(untrained)} here are features of untrained, random weights)"
+    return text
