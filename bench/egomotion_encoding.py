@@ -23,7 +23,8 @@ Usage::
     python bench/egomotion_encoding.py --weights P/egomotion/caffenet.pt --out DIR
     python bench/egomotion_encoding.py --weights P/egomotion/caffenet.pt --study demo_out/study --out DIR
 
-About 10 minutes at ``--preset small`` on 2 CPU cores; ``--preset tiny`` in about one.
+On 2 CPU cores (AMD EPYC): about 5 CPU minutes at ``--preset small`` (7 minutes wall beside other jobs),
+about one at ``--preset tiny``.
 """
 from __future__ import annotations
 
