@@ -239,6 +239,18 @@ def _accuracies(logits: dict[str, torch.Tensor], labels: dict[str, torch.Tensor]
     return {f"acc_{k}": float((v.argmax(1) == labels[k]).float().mean()) for k, v in logits.items()}
 
 
+def slowness_step(net: SiameseNet, a: torch.Tensor, b: torch.Tensor, close: torch.Tensor, margin: float
+                  ) -> tuple[torch.Tensor, dict]:
+    """The contrastive slowness loss of one batch of pairs, and the mean feature distance of close and far pairs."""
+    fa, fb = net.pair_features(a, b)
+    d = feature_distance(fa, fb).detach()
+    metrics = {
+        "d_close": float(d[close].mean()) if close.any() else float("nan"),
+        "d_far": float(d[~close].mean()) if (~close).any() else float("nan"),
+    }
+    return contrastive_loss(fa, fb, close, margin), metrics
+
+
 def pretrain_digits(
     images: np.ndarray,
     method: str = "egomotion",
@@ -277,14 +289,7 @@ def pretrain_digits(
                     logits = net(a, b)
                     labels = {k: v.to(device) for k, v in pairs.labels.items()}
                     return egomotion_loss(logits, labels), _accuracies(logits, labels)
-                fa, fb = net.pair_features(a, b)
-                close = pairs.close.to(device)
-                d = feature_distance(fa, fb).detach()
-                metrics = {
-                    "d_close": float(d[close].mean()) if close.any() else float("nan"),
-                    "d_far": float(d[~close].mean()) if (~close).any() else float("nan"),
-                }
-                return contrastive_loss(fa, fb, close, margin), metrics
+                return slowness_step(net, a, b, pairs.close.to(device), margin)
 
         start = time.perf_counter()
         history = train_loop(net, step, iterations, lr, f"pretrain {name}", loop, (generator,), device)
@@ -349,10 +354,7 @@ def pretrain_natural(
                 far = (~close).nonzero().flatten()
                 b = b.clone()
                 b[far] = b[far.roll(1)]  # a view of another pair: another photo, or another place in it
-                fa, fb = net.pair_features(a, b)
-                d = feature_distance(fa, fb).detach()
-                metrics = {"d_close": float(d[close].mean()), "d_far": float(d[~close].mean()) if len(far) else float("nan")}
-                return contrastive_loss(fa, fb, close, margin), metrics
+                return slowness_step(net, a, b, close, margin)
 
         start = time.perf_counter()
         history = train_loop(net, step, iterations, lr, f"pretrain natural {name}", loop, (generator,), device)
