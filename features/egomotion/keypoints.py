@@ -160,9 +160,9 @@ def caffenet_file_trunk(name: str, path: Path) -> Trunk:
     fc6-fc8 are not needed here) or the trunk alone (``conv1.weight`` ...).
     """
     from features.caffenet import caffenet_trunk
-    from features.weights import file_sha256
+    from features.weights import file_sha256, read_sidecar
 
-    from .files import load_state, read_json
+    from .files import load_state
 
     state = load_state(path)
     if any(k.startswith("features.") for k in state):
@@ -173,8 +173,7 @@ def caffenet_file_trunk(name: str, path: Path) -> Trunk:
     except RuntimeError as exc:
         lines = [line.strip() for line in str(exc).strip().splitlines() if line.strip()]
         raise InputError(f"is not a CaffeNet state_dict ({lines[1] if len(lines) > 1 else lines[0]})"[:300], path) from None
-    sidecar_path = Path(path).with_suffix(".json")  # pretrain's caffenet.json says what was trained
-    sidecar = read_json(sidecar_path) if sidecar_path.is_file() else {}
+    sidecar = (read_sidecar(path) or {}).get("content", {})  # pretrain's caffenet.json says what was trained
     trained = sidecar.get("trained", "")
     source = f"CaffeNet state_dict {path}" + (f" ({trained})" if trained else "")
     info = {"kind": "file", "path": str(Path(path).resolve()), "file_sha256": file_sha256(path), "trained": trained}
@@ -190,15 +189,12 @@ def imagenet_alexnet_trunk(name: str = "alexnet-imagenet") -> Trunk:
     cached: nothing is downloaded. Its architecture is torchvision's AlexNet
     (64-192-384-256-256 channels, no LRN), not CaffeNet.
     """
-    import torchvision
+    from features.weights import build_architecture, imagenet_file, load_weights
 
-    from features.weights import build_architecture, load_weights
-
-    url = torchvision.models.AlexNet_Weights.IMAGENET1K_V1.url
-    cached = Path(torch.hub.get_dir()) / "checkpoints" / url.rsplit("/", 1)[-1]
-    if not cached.is_file():
-        raise InputError(f"torchvision's ImageNet AlexNet is not in the torch hub cache ({cached} is missing); "
-                         f"nothing is downloaded: put {url.rsplit('/', 1)[-1]} there (or set TORCH_HOME) to add it")
+    found = imagenet_file("alexnet")
+    if not found.cached:
+        raise InputError(f"torchvision's ImageNet AlexNet is not in the torch hub cache ({found.path} is missing); "
+                         f"nothing is downloaded: put {found.path.name} there (or set TORCH_HOME) to add it")
     with torch.device("meta"):
         skeleton = build_architecture("alexnet")[0]
     net, info = load_weights("alexnet", "imagenet", 0, skeleton, ["features.9"])
