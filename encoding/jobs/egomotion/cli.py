@@ -40,14 +40,20 @@ def _ints(text: str) -> list[int]:
 
 
 def _common(p: argparse.ArgumentParser, out_help: str) -> None:
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--device", default="cpu", help="torch device (default: cpu)")
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    """The training commands' options: :func:`_run_args` and the compute precision."""
+    _run_args(p, out_help)
     p.add_argument("--no-fast", dest="fast", action="store_false", default=None,
                    help="plain float32, no channels_last (default: the fast path this device has natively: "
                         "bf16 autocast only where the CPU runs bf16 in hardware; see `p2v info`)")
     p.add_argument("--compute-dtype", default=None, choices=["float32", "bfloat16", "float16"],
                    help="force the compute dtype, native or not")
+
+
+def _run_args(p: argparse.ArgumentParser, out_help: str) -> None:
+    """Seed, device, threads, progress and the output folder, for every command that computes."""
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cpu", help="torch device (default: cpu)")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.add_argument("--out", required=True, type=Path, help=out_help)
     p.add_argument("--force", action="store_true", help="overwrite an existing output directory")
@@ -140,12 +146,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="pixels between the candidate matches in image B (default 4)")
     p.add_argument("--threshold", type=float, default=0.05,
                    help="a match is within when its error is at most this fraction of the diagonal (default 0.05)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--device", default="cpu", help="torch device (default: cpu)")
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
-    p.add_argument("--out", required=True, type=Path, help="output folder (keypoints.csv, .json, .png, .svg)")
-    p.add_argument("--force", action="store_true", help="overwrite an existing output folder")
+    _run_args(p, "output folder (keypoints.csv, .json, .png, .svg)")
     p.set_defaults(func=_cmd_keypoints)
     return parser
 
