@@ -41,6 +41,7 @@ def test_digit_chain_pretrain_finetune_table(tmp_path, capsys):
         assert float(r["error_mean"]) == pytest.approx(np.mean(errs), abs=1e-5)
         assert float(r["error_sd"]) == pytest.approx(np.std(errs, ddof=1), abs=1e-5)
         assert all(e == pytest.approx(round(e * 50) / 50) for e in errs)  # errors count wrong digits out of 50
+    assert {x["iterations"] for x in runs} == {"3"}  # --iterations: exactly that many at every label budget
     text = capsys.readouterr().out
     assert "(seed 20.1)" in text and "runtime" in text and "SFA (m=100)" in text  # the seed's Table 2.1 beside ours
     assert main(["table", "--finetune", str(fin), "--out", str(tab)]) == 2  # refuses to overwrite

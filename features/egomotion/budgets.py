@@ -24,6 +24,7 @@ minutes on 2 AVX2 cores in float32, and every transformation dimension at
 """
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, replace
 
 from encoding.errors import InputError
@@ -39,10 +40,13 @@ class Budget:
     iterations: int
     batch_size: int
     lr: float
-    # Finetuning BCNN-F500-D-Op on labelled digits (scratch trains the BCNN too).
+    # Finetuning BCNN-F500-D-Op on labelled digits (scratch trains the BCNN too):
+    # finetune_iterations fit up to finetune_fits labelled digits; a larger set of n
+    # gets (n / finetune_fits) ** FIT_EXPONENT times as many (finetune_iterations(), below).
     finetune_iterations: int
     finetune_batch: int
     finetune_lr: float
+    finetune_fits: int
     # Natural-image egomotion pretraining.
     natural_iterations: int
     natural_batch: int
@@ -62,6 +66,10 @@ class Budget:
         return asdict(self)
 
 
+# How the finetuning iterations that let BCNN-F500-D-Op, trained from scratch, fit its
+# labelled digits grow with their number (measured: finetune_iterations).
+FIT_EXPONENT = 0.6
+
 BUDGETS = {
     "quick": Budget(
         name="quick",
@@ -71,6 +79,7 @@ BUDGETS = {
         finetune_iterations=250,
         finetune_batch=50,
         finetune_lr=1e-3,
+        finetune_fits=300,
         natural_iterations=6000,
         natural_batch=16,
         natural_lr=3e-4,
@@ -86,6 +95,7 @@ BUDGETS = {
         finetune_iterations=4000,
         finetune_batch=125,
         finetune_lr=1e-3,
+        finetune_fits=10_000,  # the seed's 4K x 125 examples: "50 epochs for the 10K labelled examples"
         natural_iterations=40_000,
         natural_batch=125,
         natural_lr=1e-4,
@@ -168,6 +178,30 @@ def get_budget(name: str, protocol: Protocol | None = None, **overrides) -> Budg
         raise InputError(f"budget values must be positive: {', '.join(bad)}")
     base = BUDGETS[name] if protocol is None else apply_protocol(BUDGETS[name], protocol)
     return replace(base, **changes)
+
+
+def finetune_iterations(budget: Budget, n_labels: int) -> int:
+    """Finetuning iterations for ``n_labels`` labelled digits: the budget's, more where scratch needs them to fit.
+
+    Every method gets the same iterations for a label budget, so that none wins
+    by another being cut short. The quick budget's 12,500 examples (100 x 125
+    under the seed's protocol) fit 100 and 300 labels (training error 0.0%) but
+    not 1,000 or 10,000. Measured on real MNIST under the seed's protocol, one
+    run each (``bench/egomotion_fit.py``; the scratch network's error on its own
+    labelled digits, AMD EPYC, float32):
+
+    - 1,000 labels: 1.9% after 100 iterations, 0.2% after 200, 0.0% after 300;
+    - 10,000 labels: 5.3% after 100, 1.1% after 400, 0.49% after 800 (0.45% in
+      another run, with its own labelled digits and seed).
+
+    The iterations for a fit (training error <= 0.5%) grow as about the 0.6th
+    power of the labelled set: 300 -> 1,000 -> 10,000 labels, 100 -> 206 -> 820
+    iterations. Under another protocol's batch the examples seen stay the
+    same. The paper budget's 4K iterations fit its 10,000 labels: the seed's
+    protocol is untouched there.
+    """
+    grow = max(1.0, n_labels / budget.finetune_fits) ** FIT_EXPONENT
+    return math.ceil(budget.finetune_iterations * grow - 1e-9)
 
 
 def run_precision(budget: Budget, device: str, fast: bool | None = None, dtype: str | None = None) -> FastPath:

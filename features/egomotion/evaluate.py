@@ -3,7 +3,7 @@
 Pretrained methods keep their BCNN frozen: its features are computed once per
 method and only ``F500-D-Op`` is trained on them. ``scratch`` trains the whole
 BCNN-F500-D-Op from random weights on the same labelled digits, for the same
-number of iterations. Each run draws its own labelled subset (class-balanced
+number of iterations (one number per label budget: ``budgets.finetune_iterations``). Each run draws its own labelled subset (class-balanced
 and nested: a run's 100 digits are among its 300) and its own initialisation;
 all runs test on the whole test set.
 """
@@ -165,11 +165,11 @@ def train_scratch(
 def finetune_digits(
     bases: dict[str, torch.nn.Module | None],
     train_images: np.ndarray, train_labels: np.ndarray, test_images: np.ndarray, test_labels: np.ndarray,
-    n_labels: list[int], runs: int = 3, training: Training = Training(400, 64, 1e-3),
+    trainings: Mapping[int, Training], runs: int = 3,
     seed: int = 0, device: str = "cpu", precision: FastPath = EXACT, progress: bool = True,
     done: Mapping[tuple[str, int, int], FinetuneRun] | None = None, on_run: Callable[[FinetuneRun], None] | None = None,
 ) -> list[FinetuneRun]:
-    """Every method x label budget x run; ``bases[method] = None`` means train from scratch.
+    """Every method x label budget (the keys of ``trainings``) x run; ``bases[method] = None`` means train from scratch.
 
     Frozen features are divided by their root mean square over the labelled
     pool, one number per method, so a single learning rate suits methods whose
@@ -179,6 +179,7 @@ def finetune_digits(
     ``on_run`` is called after each new run (to record it).
     """
     done = dict(done or {})
+    n_labels = list(trainings)
     orders = [balanced_order(train_labels, seed + 1000 * r) for r in range(runs)]
     largest = max(n_labels)
     pool = np.unique(np.concatenate([o[:largest] for o in orders]))
@@ -206,16 +207,16 @@ def finetune_digits(
                 run_seed = seed + 1000 * r + n
                 start = time.perf_counter()
                 if base is None:
-                    err = train_scratch(train_images[idx], train_labels[idx], test_images, test_labels, training,
+                    err = train_scratch(train_images[idx], train_labels[idx], test_images, test_labels, trainings[n],
                                         run_seed, device, precision)
                     extra = 0.0
                 else:
                     rows = torch.as_tensor([where[int(i)] for i in idx])
-                    err = finetune_frozen(f_pool[rows], train_labels[idx], f_test, test_labels, training, run_seed,
-                                          device)
+                    err = finetune_frozen(f_pool[rows], train_labels[idx], f_test, test_labels, trainings[n],
+                                          run_seed, device)
                     extra = feature_seconds
                 result = FinetuneRun(method, int(n), r, float(err.test), len(test_labels),
-                                     time.perf_counter() - start + extra, training.iterations, float(err.train))
+                                     time.perf_counter() - start + extra, trainings[n].iterations, float(err.train))
                 results.append(result)
                 if on_run is not None:
                     on_run(result)

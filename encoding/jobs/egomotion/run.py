@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -28,7 +28,7 @@ import torch
 from encoding.atomic import atomic_directory, atomic_file, resumable_directory
 from encoding.errors import InputError
 
-from features.egomotion.budgets import get_budget, get_protocol, run_precision
+from features.egomotion.budgets import finetune_iterations, get_budget, get_protocol, run_precision
 from features.egomotion.files import load_state, read_csv, read_json, say, write_csv, write_json
 
 DIGIT_METHODS_ALL = (("egomotion", None), ("sfa", 10.0), ("sfa", 100.0))
@@ -137,6 +137,8 @@ def _finetune_digits(a, found) -> None:
     protocol = get_protocol(a.protocol)
     budget = get_budget(a.budget, protocol, finetune_iterations=a.iterations, finetune_batch=a.batch_size,
                         finetune_lr=a.lr)
+    if a.iterations is not None:  # exactly these iterations at every label budget
+        budget = replace(budget, finetune_fits=max(a.labels))
     precision = run_precision(budget, a.device, a.fast, a.compute_dtype)
     say(f"protocol: {protocol.name}: {protocol.note}")
     say(f"precision: {precision.describe()}")
@@ -166,12 +168,14 @@ def _finetune_digits(a, found) -> None:
         base.load_state_dict(load_state(folder / "bcnn.pt"))
         bases[info["method"]] = base
         pretrain_seconds[info["method"]] = info.get("seconds", math.nan)
-    say(f"finetuning {', '.join(bases)} with {n_labels} labels, {a.runs} runs, {budget.finetune_iterations} iterations, "
+    trainings = {n: Training(finetune_iterations(budget, n), budget.finetune_batch, budget.finetune_lr,
+                             protocol.optimizer, protocol.finetune_schedule) for n in n_labels}
+    iterations = ", ".join(f"{n}: {t.iterations}" for n, t in trainings.items())
+    say(f"finetuning {', '.join(bases)}, {a.runs} runs, iterations by label budget {iterations} (every method alike), "
         f"testing on {len(test_y)} digits")
-    training = Training(budget.finetune_iterations, budget.finetune_batch, budget.finetune_lr, protocol.optimizer,
-                        protocol.finetune_schedule)
     settings = {"command": "finetune", "data": "digits", "data_source": data.source, "methods": list(bases),
-                "n_labels": n_labels, "runs": a.runs, "n_test": len(test_y), "training": asdict(training),
+                "n_labels": n_labels, "runs": a.runs, "n_test": len(test_y),
+                "training": {str(n): asdict(t) for n, t in trainings.items()},
                 "precision": precision.to_dict(), "seed": a.seed, "pretrained": str(Path(a.pretrained).resolve()),
                 "pretrained_sha256": {i["method"]: file_sha256(f / "bcnn.pt") for f, i in found}}
     with resumable_directory(a.out, settings, force=a.force) as work:
@@ -189,7 +193,7 @@ def _finetune_digits(a, found) -> None:
 
         start = time.perf_counter()
         runs = finetune_digits(
-            bases, data.train_images, data.train_labels, test_x, test_y, n_labels, a.runs, training,
+            bases, data.train_images, data.train_labels, test_x, test_y, trainings, a.runs,
             seed=a.seed, device=a.device, precision=precision, progress=not a.quiet, done=done, on_run=record,
         )
         seconds = time.perf_counter() - start + sum(r.seconds for r in done.values())
@@ -198,7 +202,7 @@ def _finetune_digits(a, found) -> None:
         write_json(work / "finetune.json", {
             "data": "digits", "data_source": data.source, "notes": notes, "n_labels": n_labels, "skipped_n_labels": skipped,
             "runs": a.runs, "n_test": len(test_y), "budget": budget.to_dict(), "protocol": protocol.to_dict(),
-            "training": asdict(training), "precision": precision.to_dict(), "seed": a.seed,
+            "training": {str(n): asdict(t) for n, t in trainings.items()}, "precision": precision.to_dict(), "seed": a.seed,
             "pretrained": str(a.pretrained), "pretrain_seconds": pretrain_seconds,
             "pretrain_protocol": {i["method"]: (i.get("protocol") or {}).get("name", "tuned") for _, i in found},
             "finetune_seconds": finetune_seconds, "seconds": seconds,
@@ -222,13 +226,18 @@ def run_table(finetune: Path, out: Path, force: bool = False) -> None:
         if info.get("data") == "digits":
             finetuned = (info.get("protocol") or {}).get("name", "tuned")
             pretrained = info.get("pretrain_protocol") or {}
-            rows = aggregate(read_csv(finetune / "finetune.csv"),
-                             {m: f"{pretrained.get(m, '-') if m != 'scratch' else '-'}/{finetuned}"
-                              for m in info["finetune_seconds"]})
+            runs = read_csv(finetune / "finetune.csv")
+            rows = aggregate(runs, {m: f"{pretrained.get(m, '-') if m != 'scratch' else '-'}/{finetuned}"
+                                    for m in info["finetune_seconds"]})
             runtime = {m: info["pretrain_seconds"].get(m, 0.0) + s for m, s in info["finetune_seconds"].items()}
             total = sum(runtime.values())
+            iterations: dict[int, set[int]] = {}
+            for r in runs:
+                iterations.setdefault(int(r["n_labels"]), set()).add(int(r["iterations"]))
             notes = list(info.get("notes", [])) + [
-                f"runtime = pretraining + finetuning seconds per method; total {total:.0f} s ({total / 60:.1f} min)"
+                "finetuning iterations by label budget: "
+                + ", ".join(f"{n}: {'/'.join(map(str, sorted(i)))}" for n, i in sorted(iterations.items())),
+                f"runtime = pretraining + finetuning seconds per method; total {total:.0f} s ({total / 60:.1f} min)",
             ]
             text = format_digit_table(rows, runtime, notes)
             write_table_csv(rows, tmp / "table.csv")

@@ -1,0 +1,53 @@
+"""Finetuning iterations by label budget: the same for every method, longer for larger labelled sets."""
+import numpy as np
+import pytest
+
+import features.egomotion.evaluate as evaluate
+from features.egomotion.budgets import FIT_EXPONENT, finetune_iterations, get_budget, get_protocol
+from features.egomotion.evaluate import Training, finetune_digits
+from features.egomotion.mnist import sklearn_digits
+from features.egomotion.networks import digit_bcnn
+
+
+@pytest.mark.parametrize("protocol", ["seed", "tuned"])
+def test_iterations_grow_beyond_the_labels_the_budget_fits(protocol):
+    budget = get_budget("quick", get_protocol(protocol))
+    base, fits = budget.finetune_iterations, budget.finetune_fits
+    assert [finetune_iterations(budget, n) for n in (1, 100, fits)] == [base] * 3  # the budget fits these already
+    previous = base
+    for k in range(1, 6):  # doubling the labelled set multiplies the iterations by 2 ** FIT_EXPONENT
+        n = fits * 2**k
+        its = finetune_iterations(budget, n)
+        assert its > previous
+        assert base * 2 ** (FIT_EXPONENT * k) <= its < base * 2 ** (FIT_EXPONENT * k) + 1
+        previous = its
+
+
+def test_every_protocol_sees_the_same_examples_and_the_paper_budget_keeps_the_seeds():
+    seed, tuned = (get_budget("quick", get_protocol(p)) for p in ("seed", "tuned"))
+    assert seed.finetune_batch != tuned.finetune_batch
+    for n in (100, 1000, 10_000, 60_000):
+        examples = [finetune_iterations(b, n) * b.finetune_batch for b in (seed, tuned)]
+        assert abs(examples[0] - examples[1]) <= max(seed.finetune_batch, tuned.finetune_batch)
+    paper = get_budget("paper", get_protocol("seed"))
+    assert [finetune_iterations(paper, n) for n in (100, 300, 1000, 10_000)] == [4000] * 4  # the seed's 4K
+
+
+def test_each_label_budget_trains_every_method_for_its_own_iterations(monkeypatch):
+    seen = []
+    real = evaluate._train_classifier
+
+    def spy(model, batch_fn, n, training, *args):
+        seen.append((n, training.iterations))
+        return real(model, batch_fn, n, training, *args)
+
+    monkeypatch.setattr(evaluate, "_train_classifier", spy)
+    data = sklearn_digits()
+    trainings = {20: Training(1, 8, 1e-3), 40: Training(3, 8, 1e-3)}
+    runs = finetune_digits({"scratch": None, "egomotion": digit_bcnn()}, data.train_images, data.train_labels,
+                           data.test_images[:30], data.test_labels[:30], trainings, runs=2, progress=False)
+    assert sorted(set(seen)) == [(20, 1), (40, 3)] and len(seen) == 2 * 2 * 2  # 2 methods x 2 budgets x 2 runs
+    assert {(r.method, r.n_labels, r.iterations) for r in runs} == {
+        (m, n, t.iterations) for m in ("scratch", "egomotion") for n, t in trainings.items()
+    }
+    assert all(np.isfinite(r.train_error) for r in runs)
