@@ -116,3 +116,22 @@ def test_errors_are_one_line(tmp_path, capsys):
     for sub in ("pretrain", "finetune", "table", "filters"):
         assert main([sub, "--help"]) == 0
         assert "usage: p2v egomotion" in capsys.readouterr().out
+
+
+def test_weights_are_found_in_a_method_folder_or_a_pretrain_folder_of_one_method(tmp_path):
+    from encoding.errors import InputError
+    from features.egomotion.files import find_weights
+
+    pre = tmp_path / "pre"
+    (pre / "sfa_m100").mkdir(parents=True)
+    (pre / "sfa_m100" / "caffenet.pt").write_bytes(b"")
+    names = ("caffenet.pt", "bcnn.pt")
+    assert find_weights(pre / "sfa_m100" / "caffenet.pt", names) == pre / "sfa_m100" / "caffenet.pt"
+    assert find_weights(pre / "sfa_m100", names) == pre / "sfa_m100" / "caffenet.pt"
+    assert find_weights(pre, names) == pre / "sfa_m100" / "caffenet.pt"  # the one method, whatever its name
+    (pre / "egomotion").mkdir()
+    (pre / "egomotion" / "bcnn.pt").write_bytes(b"")
+    with pytest.raises(InputError, match="several networks.*egomotion, sfa_m100"):
+        find_weights(pre, names)
+    with pytest.raises(InputError, match="no caffenet.pt in this folder or its subfolders"):
+        find_weights(pre / "egomotion", ("caffenet.pt",))

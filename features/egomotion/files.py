@@ -52,3 +52,24 @@ def load_state(path: Path) -> dict:
         return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
         raise InputError(f"cannot read a state_dict ({type(exc).__name__}: {exc})", path) from None
+
+
+def find_weights(path: Path, names: tuple[str, ...]) -> Path:
+    """A state_dict file: ``path`` itself, or the first of ``names`` in the folder ``path``, or in its one subfolder
+    that has one (a ``pretrain --out`` folder of one method). Several such subfolders are an error that names them."""
+    path = Path(path)
+    if path.is_file():
+        return path
+    if not path.is_dir():
+        raise InputError("no such file or folder", path)
+    here = next((path / n for n in names if (path / n).is_file()), None)
+    if here is not None:
+        return here
+    found = [f for f in (next((sub / n for n in names if (sub / n).is_file()), None)
+                         for sub in sorted(p for p in path.iterdir() if p.is_dir())) if f is not None]
+    if len(found) == 1:
+        return found[0]
+    if not found:
+        raise InputError(f"no {' or '.join(names)} in this folder or its subfolders", path)
+    raise InputError(f"several networks in this folder ({', '.join(f.parent.name for f in found)}): "
+                     "give the folder of one", path)

@@ -19,27 +19,23 @@ from pathlib import Path
 from encoding.atomic import atomic_directory
 from encoding.errors import InputError
 
-from features.egomotion.files import say, write_csv, write_json
+from features.egomotion.files import find_weights, say, write_csv, write_json
 
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]*$")
 #: Where a ``--net`` folder may hold its state_dict (a pretrain folder or its method subfolder).
-_IN_FOLDER = ("caffenet.pt", "egomotion/caffenet.pt")
 
 
 def parse_net(spec: str) -> tuple[str, Path]:
-    """``NAME=PATH`` -> (name, the caffenet.pt it names); a folder holding caffenet.pt counts."""
+    """``NAME=PATH`` -> (name, the caffenet.pt it names: ``files.find_weights``, so a method folder counts)."""
     name, sep, path = spec.partition("=")
     if not sep or not name or not path:
         raise InputError(f"--net expects NAME=PATH, got {spec!r}")
     if not _NAME.match(name):
         raise InputError(f"--net name {name!r}: use letters, digits and _.+- (it names a line of the figure)")
-    file = Path(path)
-    if file.is_dir():
-        file = next((file / f for f in _IN_FOLDER if (file / f).is_file()), None)
-        if file is None:
-            raise InputError(f"--net {name}: no {' or '.join(_IN_FOLDER)} in this folder", path)
-    elif not file.is_file():
-        raise InputError(f"--net {name}: no such file", path)
+    try:
+        file = find_weights(Path(path), ("caffenet.pt",))
+    except InputError as exc:
+        raise InputError(f"--net {name}: {exc}") from None
     return name, file
 
 

@@ -29,7 +29,7 @@ from encoding.atomic import atomic_directory, atomic_file, resumable_directory
 from encoding.errors import InputError
 
 from features.egomotion.budgets import finetune_iterations, get_budget, get_protocol, run_precision
-from features.egomotion.files import load_state, read_csv, read_json, say, write_csv, write_json
+from features.egomotion.files import find_weights, load_state, read_csv, read_json, say, write_csv, write_json
 
 DIGIT_METHODS_ALL = (("egomotion", None), ("sfa", 10.0), ("sfa", 100.0))
 
@@ -281,13 +281,7 @@ def _initial_conv1(folder: Path):
 def run_filters(weights: Path, out: Path, force: bool = False, change: bool = False) -> None:
     from features.egomotion.filters import save_filter_figure
 
-    if weights.is_dir():
-        for name in ("caffenet.pt", "bcnn.pt", "egomotion/caffenet.pt", "egomotion/bcnn.pt"):
-            if (weights / name).is_file():
-                weights = weights / name
-                break
-        else:
-            raise InputError("no caffenet.pt or bcnn.pt in this folder", weights)
+    weights = find_weights(weights, ("caffenet.pt", "bcnn.pt"))
     state = load_state(weights)
     key = next((k for k in ("features.conv1.weight", "conv1.weight", "base.conv1.weight") if k in state), None)
     if key is None:
