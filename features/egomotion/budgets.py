@@ -17,6 +17,10 @@ labels): Adam at 3e-4 kept 81% of conv2's channels alive where 1e-3 kept
 alone, over the chain's 30 minutes) every label budget improved, to
 13.2 / 6.1% (docs/egomotion_mnist_11000).
 
+Under the seed's protocol (563 iterations x 125 pairs; finetuning iterations
+growing with the labelled set, ``finetune_iterations``) the whole chain took
+40.3 minutes on 2 AVX2 cores in float32 (docs/egomotion_seed_quick_mnist).
+
 Natural images, ``quick``: 6,000 iterations of 16 pairs (99-pixel crops of
 1,000 stimuli at 512 pixels), Adam at 3e-4, with the correlation top: 40.5
 minutes on 2 AVX2 cores in float32, and every transformation dimension at
