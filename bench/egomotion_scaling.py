@@ -28,8 +28,8 @@ DOCS = ROOT / "docs"
 SOURCES = [
     ("seed/seed", 563 * 125, DOCS / "egomotion_seed_quick_mnist" / "finetune_seed.csv"),
     ("seed/tuned", 563 * 125, DOCS / "egomotion_seed_quick_mnist" / "finetune_tuned.csv"),
-    ("seed/seed", 1689 * 125, DOCS / "egomotion_paper_mnist" / "finetune_egomotion_seed.csv"),
-    ("seed/tuned", 1689 * 125, DOCS / "egomotion_paper_mnist" / "finetune_egomotion_tuned.csv"),
+    ("seed/seed", 1689 * 125, DOCS / "egomotion_paper_mnist" / "finetune_211k_seed.csv"),
+    ("seed/tuned", 1689 * 125, DOCS / "egomotion_paper_mnist" / "finetune_211k_tuned.csv"),
     ("tuned/tuned", 1100 * 64, DOCS / "egomotion_quick_mnist" / "finetune.csv"),
     ("tuned/tuned", 11000 * 64, DOCS / "egomotion_mnist_11000" / "finetune.csv"),
 ]
