@@ -200,8 +200,10 @@ def finetune_iterations(budget: Budget, n_labels: int) -> int:
 
     The iterations for a fit (training error <= 0.5%) grow as about the 0.6th
     power of the labelled set: 300 -> 1,000 -> 10,000 labels, 100 -> 206 -> 820
-    iterations. Under another protocol's batch the examples seen stay the
-    same. The paper budget's 4K iterations fit its 10,000 labels: the seed's
+    iterations. In the quick chain that followed (3 runs per label budget),
+    scratch's training error was 0.0 / 0.0 / 0.1 / 0.4% at 100 / 300 / 1,000 /
+    10,000 labels (docs/egomotion_seed_quick_mnist). Under another protocol's
+    batch the examples seen stay the same. The paper budget's 4K iterations fit its 10,000 labels: the seed's
     protocol is untouched there.
     """
     grow = max(1.0, n_labels / budget.finetune_fits) ** FIT_EXPONENT

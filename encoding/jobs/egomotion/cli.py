@@ -109,7 +109,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--n-images", type=int, default=None, help="natural: evaluation stimuli (default 600)")
     p.add_argument("--test-limit", type=int, default=None, help="digits: use only the first N test digits (default: all)")
     _budget_args(p)
-    p.add_argument("--iterations", type=int, default=None, help="override the budget's finetuning iterations")
+    p.add_argument("--iterations", type=int, default=None,
+                   help="digits: exactly N finetuning iterations at every label budget (default: the budget's, "
+                        "more for larger labelled sets: budgets.finetune_iterations)")
     p.add_argument("--batch-size", type=int, default=None)
     p.add_argument("--lr", type=float, default=None)
     _digit_data_args(p)

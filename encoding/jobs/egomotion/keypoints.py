@@ -22,7 +22,6 @@ from encoding.errors import InputError
 from features.egomotion.files import find_weights, say, write_csv, write_json
 
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]*$")
-#: Where a ``--net`` folder may hold its state_dict (a pretrain folder or its method subfolder).
 
 
 def parse_net(spec: str) -> tuple[str, Path]:
