@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import asdict, replace
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -137,8 +137,6 @@ def _finetune_digits(a, found) -> None:
     protocol = get_protocol(a.protocol)
     budget = get_budget(a.budget, protocol, finetune_iterations=a.iterations, finetune_batch=a.batch_size,
                         finetune_lr=a.lr)
-    if a.iterations is not None:  # exactly these iterations at every label budget
-        budget = replace(budget, finetune_fits=max(a.labels))
     precision = run_precision(budget, a.device, a.fast, a.compute_dtype)
     say(f"protocol: {protocol.name}: {protocol.note}")
     say(f"precision: {precision.describe()}")
@@ -168,14 +166,16 @@ def _finetune_digits(a, found) -> None:
         base.load_state_dict(load_state(folder / "bcnn.pt"))
         bases[info["method"]] = base
         pretrain_seconds[info["method"]] = info.get("seconds", math.nan)
-    trainings = {n: Training(finetune_iterations(budget, n), budget.finetune_batch, budget.finetune_lr,
-                             protocol.optimizer, protocol.finetune_schedule) for n in n_labels}
+    trainings = {n: Training(a.iterations or finetune_iterations(budget, n),  # --iterations: exactly N everywhere
+                             budget.finetune_batch, budget.finetune_lr, protocol.optimizer, protocol.finetune_schedule)
+                 for n in n_labels}
+    training_record = {str(n): asdict(t) for n, t in trainings.items()}
     iterations = ", ".join(f"{n}: {t.iterations}" for n, t in trainings.items())
     say(f"finetuning {', '.join(bases)}, {a.runs} runs, iterations by label budget {iterations} (every method alike), "
         f"testing on {len(test_y)} digits")
     settings = {"command": "finetune", "data": "digits", "data_source": data.source, "methods": list(bases),
                 "n_labels": n_labels, "runs": a.runs, "n_test": len(test_y),
-                "training": {str(n): asdict(t) for n, t in trainings.items()},
+                "training": training_record,
                 "precision": precision.to_dict(), "seed": a.seed, "pretrained": str(Path(a.pretrained).resolve()),
                 "pretrained_sha256": {i["method"]: file_sha256(f / "bcnn.pt") for f, i in found}}
     with resumable_directory(a.out, settings, force=a.force) as work:
@@ -202,7 +202,7 @@ def _finetune_digits(a, found) -> None:
         write_json(work / "finetune.json", {
             "data": "digits", "data_source": data.source, "notes": notes, "n_labels": n_labels, "skipped_n_labels": skipped,
             "runs": a.runs, "n_test": len(test_y), "budget": budget.to_dict(), "protocol": protocol.to_dict(),
-            "training": {str(n): asdict(t) for n, t in trainings.items()}, "precision": precision.to_dict(), "seed": a.seed,
+            "training": training_record, "precision": precision.to_dict(), "seed": a.seed,
             "pretrained": str(a.pretrained), "pretrain_seconds": pretrain_seconds,
             "pretrain_protocol": {i["method"]: (i.get("protocol") or {}).get("name", "tuned") for _, i in found},
             "finetune_seconds": finetune_seconds, "seconds": seconds,
@@ -279,6 +279,8 @@ def _initial_conv1(folder: Path):
 
 
 def run_filters(weights: Path, out: Path, force: bool = False, change: bool = False) -> None:
+    from features.weights import read_sidecar
+
     from features.egomotion.filters import save_filter_figure
 
     weights = find_weights(weights, ("caffenet.pt", "bcnn.pt"))
@@ -290,10 +292,10 @@ def run_filters(weights: Path, out: Path, force: bool = False, change: bool = Fa
         raise InputError("the filter figure is written as PNG: give a .png path", out)
     if out.exists() and not force:
         raise InputError("already exists; pass --force to overwrite", out)
-    sidecar = weights.with_suffix(".json")
     title = f"conv1 filters of {weights.parent.name}/{weights.name}"
-    if sidecar.is_file():
-        title += " (" + read_json(sidecar).get("trained", "")[:60] + ")"
+    sidecar = read_sidecar(weights)  # natural pretraining's caffenet.json says what was trained
+    if sidecar is not None:
+        title += " (" + sidecar["content"].get("trained", "")[:60] + ")"
     weight = state[key]
     if change:  # what training added: a He-initialised 11x11 filter's noise hides a change of a third of its size
         weight = weight - _initial_conv1(weights.parent)
