@@ -194,8 +194,8 @@ def finetune_iterations(budget: Budget, n_labels: int) -> int:
     run each (``bench/egomotion_fit.py``; the scratch network's error on its own
     labelled digits, AMD EPYC, float32):
 
-    - 1,000 labels: 1.9% after 100 iterations, 0.2% after 200, 0.0% after 300;
-    - 10,000 labels: 5.3% after 100, 1.1% after 400, 0.49% after 800 (0.45% in
+    - 1,000 labels: 2.1% after 100 iterations, 0.1% after 200, 0.0% after 300;
+    - 10,000 labels: 5.2% after 100, 1.2% after 400, 0.50% after 800 (0.45% in
       another run, with its own labelled digits and seed).
 
     The iterations for a fit (training error <= 0.5%) grow as about the 0.6th
