@@ -8,6 +8,8 @@ given to himalaya as its ``n_iter`` array) and the same score, with per-voxel
 alphas (``local_alpha``): each score in turn (``--scoring both``, the
 default): Pearson r (``scoring="r"``, himalaya's ``correlation_score``) and
 the squared loss (``scoring="r2"``, himalaya's default ``r2_score``). Ours
+runs with ``calibrate=False`` (himalaya's model has no calibration; the
+calibrated test score, our default, is printed beside). Ours
 scores R^2 of the prediction with its held-out mean removed (the test set's
 R^2 in ``encoding.partition``); himalaya's keeps the offset of the held-out
 mean from the fold's training mean, so CV R^2 differ by that offset's share
@@ -75,9 +77,12 @@ def make_data(sizes, V, seed=0):
 
 
 def run_ours(train, test, Y_train, candidates, grid, scoring="r"):
-    model = BandedRidgeCV(n_iter=candidates, alphas=grid, cv=N_FOLDS, progress=False, scoring=scoring).fit(train,
-                                                                                                          Y_train)
-    return model.predict(test), model.cv_scores_all_, model.best_candidate_
+    """Our fit without the calibration (himalaya has none), and the calibrated predictions beside it."""
+    model = BandedRidgeCV(n_iter=candidates, alphas=grid, cv=N_FOLDS, progress=False, scoring=scoring,
+                          calibrate=False).fit(train, Y_train)
+    pred = model.predict(test)
+    calibrated = model.intercept_ + (pred - model.intercept_) * np.clip(model.cv_slopes_, 0, 1)
+    return pred, model.cv_scores_all_, model.best_candidate_, calibrated
 
 
 def run_himalaya(train, test, Y_train, candidates, grid, scoring="r"):
@@ -142,7 +147,7 @@ def compare(scoring, train, test, Y_train, Y_test, candidates, grid, sizes, V, n
     print(f"# ours {ours.seconds:.1f} s, {mib(ours.peak_bytes)}", flush=True)
     him = measure(run_himalaya, train, test, Y_train, candidates, grid, scoring)
     print(f"# himalaya {him.seconds:.1f} s, {mib(him.peak_bytes)}", flush=True)
-    (p_ours, cv_ours, best_ours), (p_him, cv_him, best_him) = ours.result, him.result
+    (p_ours, cv_ours, best_ours, p_calibrated), (p_him, cv_him, best_him) = ours.result, him.result
     r_ours, r_him = test_score(Y_test, p_ours), test_score(Y_test, p_him)
     top2 = np.sort(cv_ours, axis=0)[-2:]
     decisive = (top2[1] - top2[0]) > 1e-3
@@ -158,7 +163,8 @@ def compare(scoring, train, test, Y_train, Y_test, candidates, grid, sizes, V, n
                f"{him.seconds:.1f} s (CPU {him.cpu_seconds:.1f} s) {mib(him.peak_bytes)}; same weights on all voxels "
                f"{(best_ours == best_him).mean():.4f} ({decisive.sum()} decisive of {V}); mean test {scoring} ours "
                f"{r_ours.mean():.4f} himalaya {r_him.mean():.4f}, max |diff| {np.abs(r_ours - r_him).max():.2e}; "
-               f"max |CV {scoring} diff| {cv_diff:.2e}")
+               f"max |CV {scoring} diff| {cv_diff:.2e}; ours calibrated (the default) mean test {scoring} "
+               f"{test_score(Y_test, p_calibrated).mean():.4f}")
     print(summary_line(f"banded scoring={scoring} p={'/'.join(map(str, sizes))} V={V} n_iter={n_iter} vs himalaya",
                        checks, details))
 

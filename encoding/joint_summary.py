@@ -10,7 +10,10 @@ ROI, :func:`joint_summary` gives
   resamples of the ROI's fitted voxels (the same resamples for all), and the
   *best single space*: the space of the highest mean R^2 in that ROI;
 * the median slope (1: predictions on the right scale; below 1: spread too
-  wide, R^2 charged for it; above 1: shrunk too much);
+  wide, R^2 charged for it; above 1: shrunk too much) over the voxels with a
+  finite slope (a voxel whose calibrated prediction is constant has none, but
+  its R^2 counts), ± the sd of the median over the same bootstrap resamples,
+  and the ROIs where it is outside :data:`SLOPE_RANGE` (:attr:`JointSummary.slope_misses`);
 * the check of the joint model against its best part: ``joint >= best single
   - 1 sd`` (the best single space's bootstrap sd), and ``joint > 0`` where the
   best single space's R^2 is. ROIs that fail are named in :attr:`JointSummary.failures`.
@@ -23,6 +26,8 @@ from typing import Mapping, Sequence
 import numpy as np
 
 SINGLE_PREFIX = "single_r2__"
+#: Where a median slope says "on the right scale" (issue 28).
+SLOPE_RANGE = (0.85, 1.15)
 
 
 def single_spaces(table: Mapping[str, np.ndarray]) -> list[str]:
@@ -48,8 +53,18 @@ class JointSummary:
     single_mean: np.ndarray  # (S, R)
     single_sd: np.ndarray  # (S, R)
     median_slope: np.ndarray  # (R,)
+    median_slope_sd: np.ndarray  # (R,) sd of the median over the bootstrap resamples
     n_bootstrap: int
     seed: int
+
+    @property
+    def slope_misses(self) -> dict[str, str]:
+        """ROI -> its median slope and sd where the median is outside :data:`SLOPE_RANGE` (empty: none)."""
+        low, high = SLOPE_RANGE
+        return {roi: f"median slope {m:.2f} ± {sd:.2f}, {abs(m - (low if m < low else high)) / sd:.1f} sd "
+                     f"{'below' if m < low else 'above'} [{low}, {high}]"
+                for roi, m, sd in zip(self.rois, self.median_slope, self.median_slope_sd)
+                if np.isfinite(m) and not low <= m <= high}
 
     @property
     def best_single(self) -> list[str]:
@@ -94,14 +109,18 @@ class JointSummary:
             f"{_pm(m, s, digits)} ({b})" if b else "–" for m, s, b in zip(self.best_mean, self.best_sd,
                                                                              self.best_single)) + " |")
         lines.append("| median slope | " + " | ".join(
-            f"{v:.2f}" if np.isfinite(v) else "–" for v in self.median_slope) + " |")
-        fails = self.failures
+            _pm(m, sd, 2) for m, sd in zip(self.median_slope, self.median_slope_sd)) + " |")
+        fails, misses = self.failures, self.slope_misses
         verdict = ("joint R² ≥ best single − 1 sd, and positive where the best single space's is, in every ROI"
                    if not fails else "worse than its best part in " + "; ".join(f"{k}: {v}" for k, v in fails.items()))
+        low, high = SLOPE_RANGE
+        verdict += (f". Median slope in [{low}, {high}] in every ROI" if not misses else
+                    f". Median slope outside [{low}, {high}] in " + "; ".join(f"{k}: {v}" for k, v in misses.items()))
         return ("\n".join(lines) + f"\n\nThe joint model beside its best part ({self.label}): mean test R² per ROI, "
                 f"± sd over {self.n_bootstrap} bootstrap resamples (seed {self.seed}) of the ROI's fitted voxels, "
                 "each space alone fitted with the joint model's score and a per-voxel alpha; the median over the "
-                "ROI's voxels of the slope of the test responses on the joint prediction (1: the right scale). "
+                "ROI's voxels of the slope of the test responses on the joint prediction (1: the right scale; ± sd "
+                "of the median over the same resamples; the predictions are calibrated on the training folds). "
                 f"{verdict}.\n")
 
     def to_json(self) -> dict:
@@ -113,7 +132,8 @@ class JointSummary:
                 "spaces": self.spaces, "single_mean": [clean(r) for r in self.single_mean],
                 "single_sd": [clean(r) for r in self.single_sd], "best_single": self.best_single,
                 "best_mean": clean(self.best_mean), "best_sd": clean(self.best_sd),
-                "median_slope": clean(self.median_slope), "failures": self.failures,
+                "median_slope": clean(self.median_slope), "median_slope_sd": clean(self.median_slope_sd),
+                "slope_range": list(SLOPE_RANGE), "slope_misses": self.slope_misses, "failures": self.failures,
                 "n_bootstrap": self.n_bootstrap, "seed": self.seed}
 
 
@@ -131,17 +151,21 @@ def joint_summary(roi: np.ndarray, joint_r2: np.ndarray, single_r2: Mapping[str,
     spaces = list(single_r2)
     values = 100.0 * np.column_stack([joint_r2] + [single_r2[s] for s in spaces]).astype(np.float64)
     slope = np.asarray(slope, dtype=np.float64)
-    counted = np.asarray(counted, dtype=bool) & np.isfinite(values).all(1) & np.isfinite(slope)
+    counted = np.asarray(counted, dtype=bool) & np.isfinite(values).all(1)
     roi = np.asarray(roi).astype(str)
     R, S = len(rois), len(spaces)
     mean, sd = np.full((S + 1, R), np.nan), np.full((S + 1, R), np.nan)
-    median, n = np.full(R, np.nan), np.zeros(R, dtype=int)
+    median, median_sd, n = np.full(R, np.nan), np.full(R, np.nan), np.zeros(R, dtype=int)
     for r, name in enumerate(rois):
         inside = counted & (roi == name)
         n[r] = int(inside.sum())
         if n[r]:
             result = bootstrap_means(values[inside], n_bootstrap=n_bootstrap, seed=seed)
             mean[:, r], sd[:, r] = result.mean, result.sd
-            median[r] = float(np.median(slope[inside]))
-    return JointSummary(label, list(rois), n, mean[0], sd[0], spaces, mean[1:], sd[1:], median, int(n_bootstrap),
-                        int(seed))
+        slopes = slope[inside & np.isfinite(slope)]
+        if len(slopes):
+            median[r] = float(np.median(slopes))
+            index = np.random.default_rng(seed).integers(0, len(slopes), size=(n_bootstrap, len(slopes)))
+            median_sd[r] = float(np.median(slopes[index], axis=1).std(ddof=1)) if n_bootstrap > 1 else np.nan
+    return JointSummary(label, list(rois), n, mean[0], sd[0], spaces, mean[1:], sd[1:], median, median_sd,
+                        int(n_bootstrap), int(seed))

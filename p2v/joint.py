@@ -8,7 +8,11 @@ fitted voxel:
 
 * ``slope``: the least-squares slope of the repeat-averaged test responses on
   the joint prediction, ``cov(y, yhat) / var(yhat)``; 1 for predictions on the
-  right scale, below 1 for predictions spread too wide.
+  right scale, below 1 for predictions spread too wide. The joint model is
+  calibrated (``BandedRidgeCV(calibrate=True)``): each voxel's predictions are
+  multiplied by its CV slope, chosen on the training folds only, so that the
+  test slope is near 1 without the test set having been looked at.
+
 The candidate weightings are ``n_iter`` Dirichlet draws plus every space
 alone (the simplex's vertices): a voxel best predicted by one space (the 19
 categories in PPA) can choose it, so the joint model's CV score is never below
@@ -117,6 +121,9 @@ def fit_joint(inputs, Y_train: np.ndarray, Y_test: np.ndarray, *, n_iter: int, p
         "weights": {s: {"mean": float(joint.weights_[i].mean()), "median": float(np.median(joint.weights_[i])),
                         "n_largest": int((largest == i).sum())} for i, s in enumerate(spaces)},
         "best_alphas": alpha_summary(joint.best_alphas_),
+        "calibration": "each voxel's predictions times its CV slope (held-out responses on held-out predictions, "
+                       "pooled over the folds), clipped to [0, 1]",
+        "median_cv_slope": float(np.median(joint.cv_slopes_)),
         f"cv_{scoring}_mean": float(np.mean(joint.cv_scores_)),
         "median_slope": float(np.nanmedian(slopes)),
         "n_negative": parts.n_negative,

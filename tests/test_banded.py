@@ -43,7 +43,8 @@ def test_fixed_weights_equal_ridge_on_the_scaled_concatenation(gamma):
     spaces, Y = make_spaces()
     train, test = slice(0, 50), slice(50, 60)
     alpha = 30.0
-    model = BandedRidgeCV(n_iter=np.array([gamma]), alphas=[alpha], cv=3).fit([X[train] for X in spaces], Y[train])
+    model = BandedRidgeCV(n_iter=np.array([gamma]), alphas=[alpha], cv=3, calibrate=False).fit(
+        [X[train] for X in spaces], Y[train])
     Zs, Zs_new = scaled_concatenation([X[train] for X in spaces], [X[test] for X in spaces], gamma)
     Yc = Y[train] - Y[train].mean(0)
     w = np.linalg.solve(Zs.T @ Zs + alpha * np.eye(Zs.shape[1]), Zs.T @ Yc)
@@ -95,6 +96,45 @@ def test_cv_scores_match_bruteforce_sklearn(scoring):
     np.testing.assert_array_equal(model.best_alphas_, chosen_alpha)
     np.testing.assert_allclose(model.deltas_, np.log(candidates[best].T) - np.log(chosen_alpha), rtol=0, atol=0)
     assert model.deltas_.shape == (3, V) and model.weights_.shape == (3, V)
+
+
+def test_calibration_is_the_held_out_slope_of_the_choice_made_without_the_fold():
+    """cv_slopes_, by brute force with sklearn's Ridge: for each fold k, the candidate and alpha of the best mean
+    R^2 over the other folds; the slope of fold k's responses on that choice's fold-k predictions, pooled over k.
+    The predictions are the uncalibrated ones times that slope clipped to [0, 1]."""
+    spaces, Y = make_spaces(seed=5, V=6)
+    rng = np.random.default_rng(5)
+    Y = Y + 8 * rng.standard_normal(Y.shape) * np.array([0, 0.5, 1, 2, 4, 8])  # from clean to pure noise
+    train, test = slice(0, 48), slice(48, 60)
+    alphas = [1.0, 10.0, 100.0, 1000.0]
+    candidates = dirichlet_candidates(6, 3, random_state=1)
+    kw = dict(n_iter=candidates, alphas=alphas, cv=4)
+    model = BandedRidgeCV(**kw).fit([X[train] for X in spaces], Y[train])
+    raw = BandedRidgeCV(**kw, calibrate=False).fit([X[train] for X in spaces], Y[train])
+    np.testing.assert_array_equal(raw.best_candidate_, model.best_candidate_)
+    V, folds, Yt = Y.shape[1], kfold_splits(48, 4), Y[train]
+    score, cross, pp = (np.zeros((4, len(candidates), len(alphas), V)) for _ in range(3))
+    for c, gamma in enumerate(candidates):
+        Zs = np.hstack([np.sqrt(g) * zscore(X[train])[0] for g, X in zip(gamma, spaces)])
+        for k, (tr, te) in enumerate(folds):
+            for a, alpha in enumerate(alphas):
+                pred = Ridge(alpha=alpha).fit(Zs[tr], Yt[tr]).predict(Zs[te])
+                y, p = Yt[te] - Yt[te].mean(0), pred - pred.mean(0)
+                score[k, c, a] = held_out_score("r2", Yt[te], pred)
+                cross[k, c, a], pp[k, c, a] = (p * y).sum(0), (p * p).sum(0)
+    sum_cross, sum_pp = np.zeros(V), np.zeros(V)
+    for k in range(4):
+        rest = np.delete(score, k, axis=0).mean(0).reshape(-1, V)  # (candidates x alphas, V)
+        chosen = rest.argmax(0)
+        sum_cross += cross[k].reshape(-1, V)[chosen, np.arange(V)]
+        sum_pp += pp[k].reshape(-1, V)[chosen, np.arange(V)]
+    np.testing.assert_allclose(model.cv_slopes_, sum_cross / sum_pp, rtol=1e-8, atol=TOL)
+    assert (model.cv_slopes_[:2] > 0.5).all() and model.cv_slopes_.min() < 0.5  # the set spans the clip
+    np.testing.assert_array_equal(model.calibration_, np.clip(model.cv_slopes_, 0, 1))
+    np.testing.assert_array_equal(raw.calibration_, np.ones(V))
+    new = [X[test] for X in spaces]
+    np.testing.assert_allclose(model.predict(new, split=True), raw.predict(new, split=True) * model.calibration_,
+                               rtol=0, atol=TOL * np.abs(raw.predict(new, split=True)).max())
 
 
 def test_split_sums_to_joint_and_input_forms_agree(tmp_path):

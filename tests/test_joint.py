@@ -86,7 +86,7 @@ def test_the_product_parts_sum_to_the_joint_r2_and_recover_the_true_shares(job):
     assert np.all(np.isfinite(as_float(table["single_r2__gabor"])[fitted]))
     full = json.loads((job / "JOINT" / "fit.json").read_text())
     assert full["scoring"] == "r" and full["joint"]["scoring"] == "r2"  # the defaults, recorded
-    assert full["joint"]["median_slope"] == pytest.approx(np.median(b), abs=1e-6)
+    assert full["joint"]["median_slope"] == pytest.approx(np.nanmedian(b), abs=1e-6)
     meta = full["joint"]
     assert meta["spaces"] == SPACES and meta["partition"] == "product" and meta["n_iter"] == 10
     assert meta["sub_models"] == [] and meta["n_negative"] == {
@@ -135,7 +135,13 @@ def test_the_report_adds_the_partition_per_roi(job, capsys):
         inside = stationary & (roi == name)
         alone = {s: 100 * as_float(table[f"single_r2__{s}"])[inside].mean() for s in check["spaces"]}
         assert check["best_single"][r] == max(alone, key=alone.get)
-        assert check["median_slope"][r] == pytest.approx(np.median(as_float(table["joint_slope"])[inside]))
+        slopes = as_float(table["joint_slope"])[inside]
+        slopes = slopes[np.isfinite(slopes)]
+        assert check["median_slope"][r] == pytest.approx(np.median(slopes))
+        index = np.random.default_rng(check["seed"]).integers(0, len(slopes), (check["n_bootstrap"], len(slopes)))
+        assert check["median_slope_sd"][r] == pytest.approx(np.median(slopes[index], axis=1).std(ddof=1))
+        low, high = check["slope_range"]
+        assert (name in check["slope_misses"]) == (not low <= check["median_slope"][r] <= high)
     assert "median slope" in (out_joint / "partition.md").read_text()
     assert "unique gabor" in (out_joint / "partition.md").read_text()
     assert "product" in (out_joint / "partition.md").read_text()

@@ -37,6 +37,22 @@ As himalaya's ``MultipleKernelRidgeCV(solver="random_search")``:
   ``intercept_`` is the training mean of ``Y``, which belongs to no space.
   ``predict(X, split=True)`` gives the S contributions, (S, n, V), whose sum
   plus ``intercept_`` is ``predict(X)``.
+* **Calibration** (``calibrate=True``, the default). At fMRI-like SNR the
+  chosen fit's predictions are spread too wide: of many near-equal
+  candidates the search keeps the one that fitted the folds' noise best
+  (measured on the ``small`` preset: median test slope 0.70 in V3, where
+  the chosen fits' own CV slope is 0.95). Each voxel's predictions are
+  therefore multiplied by its held-out slope (``cv_slopes_``), clipped to
+  [0, 1] (``calibration_``): for each fold in turn, the choice is made on
+  the other folds' scores and its predictions on that fold are compared with
+  the responses there; the least-squares slope pools the folds. So the slope
+  is measured on responses the choice did not see, and the test set sees
+  none of it. (Tried and dropped: shrinking each voxel's slope toward its
+  ROI's pooled slope, empirical-Bayes or fully: no ROI's test slope moved
+  toward 1 by more than its sampling error, and R^2 fell in V3 and LO.) It scales
+  every space's contribution alike, so the weights ``deltas_`` and the
+  shares of a partition are unchanged; ``calibrate=False`` gives himalaya's
+  model.
 """
 from __future__ import annotations
 
@@ -129,11 +145,16 @@ class RandomSearch:
         That best alpha, per candidate.
     best : ndarray of int, shape (V,)
         The chosen candidate per voxel.
+    fold_sums : ndarray of shape (2, n_folds, V)
+        Per fold ``k``, the sums ``p.y`` and ``p.p`` of the held-out responses
+        and predictions of the choice made without fold ``k``
+        (:func:`random_search_cv`, :func:`held_out_slopes`).
     """
 
     scores: np.ndarray
     alpha_index: np.ndarray
     best: np.ndarray
+    fold_sums: np.ndarray
 
     @property
     def cv_scores(self) -> np.ndarray:
@@ -154,26 +175,57 @@ def degrees_of_freedom(bases, alphas) -> np.ndarray:
 
 def random_search_cv(kernels: SpaceKernels, Y, candidates, alphas, splits, *, y_mean=None, voxel_batch=None,
                      device="cpu", dtype=torch.float32, progress=None, scoring="r2") -> RandomSearch:
-    """CV scores of every candidate weighting and alpha, and each voxel's choice (module docstring).
+    """CV scores of every candidate weighting and alpha, each voxel's choice, and its held-out slope.
 
-    Identical candidate rows are scored once.
+    The choice: module docstring. The slope: for each fold ``k`` in turn, the
+    choice made by the same rule on the other folds' scores alone, and the sums
+    ``p.y``, ``p.p`` of that choice on fold ``k``; pooled over ``k``,
+    ``sum p.y / sum p.p`` is the slope of held-out responses on predictions
+    of a choice that never saw them (the selection's optimism included, which
+    the slope at the all-fold choice would hide). Identical candidate rows are
+    scored once.
     """
     V = Y.shape[1]
     tol = tie_tolerance(dtype)
     unique, inverse = np.unique(np.asarray(candidates), axis=0, return_inverse=True)
-    scores = np.empty((len(unique), V))
-    alpha_index = np.empty((len(unique), V), dtype=np.int64)
-    dof = np.empty((len(unique), V))
+    F, U = len(splits), len(unique)
+    scores = np.empty((U, V))
+    alpha_index = np.empty((U, V), dtype=np.int64)
+    dof = np.empty((U, V))
+    # per candidate and left-out fold k: the score on the other folds at their best alpha, its dof, fold k's sums
+    rest_score, rest_dof, rest_cross, rest_pp = (np.empty((U, F, V)) for _ in range(4))
+    order = -np.asarray(alphas, dtype=np.float64)
+    columns = np.arange(V)
     for u, gamma in enumerate(unique):
         bases = dual_bases(kernels.combine(gamma), splits)
-        mean = cv_scores(bases, Y, alphas, y_mean=y_mean, voxel_batch=voxel_batch, device=device, dtype=dtype,
-                         progress=progress, scoring=scoring).scores.mean(0)  # (A, V)
-        alpha_index[u] = most_regularised(mean, -np.asarray(alphas, dtype=np.float64), tol)
-        scores[u] = mean[alpha_index[u], np.arange(V)]
-        dof[u] = degrees_of_freedom(bases, alphas)[alpha_index[u]]
+        cv = cv_scores(bases, Y, alphas, y_mean=y_mean, voxel_batch=voxel_batch, device=device, dtype=dtype,
+                       progress=progress, scoring=scoring, sums=True)
+        dof_alpha = degrees_of_freedom(bases, alphas)
+        total = cv.scores.sum(0)  # (A, V)
+        mean = total / F
+        alpha_index[u] = most_regularised(mean, order, tol)
+        scores[u] = mean[alpha_index[u], columns]
+        dof[u] = dof_alpha[alpha_index[u]]
+        for k in range(F):
+            rest = (total - cv.scores[k]) / max(F - 1, 1)
+            a = most_regularised(rest, order, tol)
+            rest_score[u, k], rest_dof[u, k] = rest[a, columns], dof_alpha[a]
+            rest_cross[u, k], rest_pp[u, k] = cv.cross[k, a, columns], cv.pp[k, a, columns]
     inverse = inverse.ravel()
     scores, alpha_index, dof = scores[inverse], alpha_index[inverse], dof[inverse]
-    return RandomSearch(scores, alpha_index, most_regularised(scores, dof, tol))
+    fold_sums = np.empty((2, F, V))
+    for k in range(F):
+        chosen = most_regularised(rest_score[inverse, k], rest_dof[inverse, k], tol)
+        fold_sums[0, k] = rest_cross[inverse, k][chosen, columns]
+        fold_sums[1, k] = rest_pp[inverse, k][chosen, columns]
+    return RandomSearch(scores, alpha_index, most_regularised(scores, dof, tol), fold_sums)
+
+
+def held_out_slopes(fold_sums: np.ndarray) -> np.ndarray:
+    """Each voxel's held-out slope (V,), ``sum_k p.y / sum_k p.p`` of the folds' sums (2, F, V); 0 where the
+    predictions are 0."""
+    cross, pp = np.asarray(fold_sums[0], dtype=np.float64).sum(0), np.asarray(fold_sums[1], dtype=np.float64).sum(0)
+    return np.divide(cross, pp, out=np.zeros_like(pp), where=pp > 0)
 
 
 def refit_banded(kernels: SpaceKernels, Y, candidates, search: RandomSearch, alphas, *, y_mean, voxel_batch=4096,
@@ -258,6 +310,9 @@ class BandedRidgeCV(MultiOutputMixin, RegressorMixin, BaseEstimator):
         The CV score that chooses each voxel's weights and alpha (module
         docstring, with the tie rule): R^2 of the held-out predictions, or
         their Pearson r. :meth:`score` is the Pearson r either way.
+    calibrate : bool, default True
+        Multiply each voxel's predictions by its held-out slope clipped to
+        [0, 1] (module docstring); False leaves them as the ridge gives them.
     device : str, default "cpu"
     chunk_size : int or None, default 8192
         Feature columns read and z-scored at a time.
@@ -280,8 +335,14 @@ class BandedRidgeCV(MultiOutputMixin, RegressorMixin, BaseEstimator):
         Mean CV score (``scoring``) at each voxel's choice.
     cv_scores_all_ : ndarray of shape (n_candidates, V)
         Per candidate, the mean CV score at its best alpha (himalaya's ``cv_scores_``).
+    cv_fold_sums_ : ndarray of shape (2, n_folds, V)
+        Per fold, ``p.y`` and ``p.p`` of its responses and the predictions of the choice made on the other folds.
+    cv_slopes_ : ndarray of shape (V,)
+        The held-out slopes from those sums, pooled over the folds (:func:`held_out_slopes`).
+    calibration_ : ndarray of shape (V,)
+        The factor the predictions are multiplied by: ``cv_slopes_`` clipped to [0, 1], or 1 without ``calibrate``.
     dual_coef_ : ndarray of shape (n, V)
-        Coefficients of penalty 1 on ``sum_i exp(deltas_i) K_i``.
+        Coefficients of penalty 1 on ``sum_i exp(deltas_i) K_i``, times ``calibration_``.
     intercept_ : ndarray of shape (V,)
         Training mean of ``Y``.
     n_features_in_ : int
@@ -289,8 +350,9 @@ class BandedRidgeCV(MultiOutputMixin, RegressorMixin, BaseEstimator):
     """
 
     def __init__(self, n_iter=20, cv=5, alphas=None, groups=None, concentration=(0.1, 1.0), random_state=0,
-                 device="cpu", *, chunk_size=8192, voxel_batch=None, progress=None, scoring="r2"):
+                 device="cpu", *, chunk_size=8192, voxel_batch=None, progress=None, scoring="r2", calibrate=True):
         self.scoring = scoring
+        self.calibrate = calibrate
         self.n_iter = n_iter
         self.cv = cv
         self.alphas = alphas
@@ -351,7 +413,11 @@ class BandedRidgeCV(MultiOutputMixin, RegressorMixin, BaseEstimator):
         self.alphas_, self.best_alphas_, self.cv_splits_ = alphas, best_alphas, splits
         self.cv_scores_all_, self.cv_scores_ = search.scores, search.cv_scores
         self.best_candidate_ = search.best
-        self.dual_coef_ = (coef * best_alphas[None, :]).astype(coef.dtype)  # penalty 1 on exp(deltas)-weighted kernels
+        self.cv_fold_sums_ = search.fold_sums
+        self.cv_slopes_ = held_out_slopes(search.fold_sums)
+        self.calibration_ = np.clip(self.cv_slopes_, 0.0, 1.0) if self.calibrate else np.ones(Y.shape[1])
+        # penalty 1 on the exp(deltas)-weighted kernels, then the calibration
+        self.dual_coef_ = (coef * (best_alphas * self.calibration_)[None, :]).astype(coef.dtype)
         self.intercept_ = y_mean
         self.means_, self.scales_ = kernels.means, kernels.scales
         # row means of each training kernel: new kernels are centred like the training ones

@@ -159,15 +159,22 @@ class CVScores:
     scores : ndarray of shape (n_folds, A, V), float64
     components : list of int
         Per fold, the number K of :class:`AlphaComponents` computed.
+    cross, pp : ndarray of shape (n_folds, A, V), float64, or None
+        With ``sums=True``: each fold's held-out sums ``p.y`` and ``p.p``
+        (fold-centred, predictions at their own scale); ``cross / pp`` is the
+        slope of the held-out responses on the held-out predictions.
     """
 
     scores: np.ndarray
     components: list[int]
+    cross: np.ndarray | None = None
+    pp: np.ndarray | None = None
 
 
 def cv_scores(bases: Sequence[SpectralBasis], Y, alphas, *, y_mean=None, voxel_batch=None, n_targets=None,
-              device="cpu", dtype=torch.float32, progress=None, scoring: str = "r") -> CVScores:
-    """Pearson r or R^2 on each fold's held-out rows, for every alpha and voxel.
+              device="cpu", dtype=torch.float32, progress=None, scoring: str = "r", sums: bool = False) -> CVScores:
+    """Pearson r or R^2 on each fold's held-out rows, for every alpha and voxel (and, with ``sums``, the sums
+    ``p.y`` and ``p.p`` they come from).
 
     Both from the same three sums over the fold's held-out rows, responses
     ``y`` and predictions ``p`` centred over those rows: ``r = p.y /
@@ -202,6 +209,7 @@ def cv_scores(bases: Sequence[SpectralBasis], Y, alphas, *, y_mean=None, voxel_b
     np_dtype = np.float64 if dtype == torch.float64 else np.float32
     y_mean = np.zeros(V, dtype=np_dtype) if y_mean is None else np.asarray(y_mean).astype(np_dtype)
     scores = np.zeros((len(bases), A, V))
+    cross_sums, pp_sums = (np.zeros((len(bases), A, V)), np.zeros((len(bases), A, V))) if sums else (None, None)
     comps = [alpha_components(basis, alphas, n_targets or V) for basis in bases]
     # pp[a] = sum_kl c_ak c_al gram_kl: one product with the (K K, A) outer products
     coef_pairs = [(c.coef[:, :, None] * c.coef[:, None, :]).reshape(A, -1).T.contiguous() for c in comps]
@@ -225,18 +233,21 @@ def cv_scores(bases: Sequence[SpectralBasis], Y, alphas, *, y_mean=None, voxel_b
             cross = torch.bmm(G, Y_te_t[:, :, None])[:, :, 0] @ comp.coef.T
             yy = torch.linalg.vecdot(Y_te_t, Y_te_t, dim=-1)
             pp, cross, yy = (t.cpu().numpy().astype(np.float64) for t in (pp, cross, yy))
-            if scoring == "r2":  # the predictions' scale back: pred_a = scale_a (coef_a . components)
-                pp, cross = pp * comp.scale**2, cross * comp.scale
+            # the predictions' scale back: pred_a = scale_a (coef_a . components)
+            pp, cross = pp.clip(0) * comp.scale**2, cross * comp.scale
+            if scoring == "r2":
                 yy = np.broadcast_to(yy[:, None], pp.shape)
-                score = np.divide(2 * cross - pp.clip(0), yy, out=np.zeros_like(pp), where=yy > 0)
+                score = np.divide(2 * cross - pp, yy, out=np.zeros_like(pp), where=yy > 0)
             else:
-                denom = np.sqrt(pp.clip(0) * yy[:, None])
+                denom = np.sqrt(pp * yy[:, None])
                 score = np.divide(cross, denom, out=np.zeros_like(denom), where=denom > 0)
             scores[f, :, batch] = score.T
+            if sums:
+                cross_sums[f, :, batch], pp_sums[f, :, batch] = cross.T, pp.T
         bar.update(Y_t.shape[0])
     components = [c.coef.shape[1] for c in comps]
     bar.close()
-    return CVScores(scores, components)
+    return CVScores(scores, components, cross_sums, pp_sums)
 
 
 @dataclass
