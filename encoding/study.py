@@ -11,6 +11,7 @@ Layout (contract, see README "Study directory")::
     categories.tsv           optional: split, index, one 0/1 column per category
     truth.tsv                synthetic only: voxel, kind, space, snr, stationary
     mask.nii.gz              optional 3-D mask; voxel v sits at (i, j, k)
+    mesh/                    a native-mesh surface study's own mesh, GIFTI (see :mod:`encoding.native_mesh`)
 
 A surface study (``study.json``'s ``"mesh"``, see :mod:`encoding.surface`) has
 vertices for voxels: ``hemi``, ``vertex`` in ``voxels.tsv``, no mask.
@@ -22,7 +23,7 @@ from __future__ import annotations
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -276,8 +277,12 @@ def load_study(path: str | Path, mmap: bool = True) -> Study:
     return study
 
 
-def save_study(study: Study, out: str | Path, force: bool = False) -> Path:
-    """Write ``study`` as a study directory, atomically (see :func:`atomic_directory`)."""
+def save_study(study: Study, out: str | Path, force: bool = False,
+               write_more: Callable[[Path], object] | None = None) -> Path:
+    """Write ``study`` as a study directory, atomically (see :func:`atomic_directory`).
+
+    ``write_more(directory)`` writes further files into the directory before it is published (a native mesh).
+    """
     out = Path(out)
     study.validate()
     with atomic_directory(out, force=force) as tmp:
@@ -308,6 +313,8 @@ def save_study(study: Study, out: str | Path, force: bool = False) -> Path:
             import nibabel as nib
 
             nib.save(study.mask, tmp / "mask.nii.gz")
+        if write_more is not None:
+            write_more(tmp)
     study.path = out
     return out
 

@@ -23,6 +23,7 @@ ships fsaverage5 (nothing downloaded); it is imported inside the functions.
 """
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -37,6 +38,20 @@ MESHES = {"fsaverage5": 10242, "fsaverage6": 40962, "fsaverage": 163842}
 NATIVE = "native"
 HEMI_GAP = 20.0  # mm between the two hemispheres' flat patches
 INSTALL_HINT = 'pip install "pixels2voxels[brain]"'
+
+
+_LEFT = re.compile(r"(^lh\.)|(\.L\.)|(hemi-L)")
+_RIGHT = re.compile(r"(^rh\.)|(\.R\.)|(hemi-R)")
+
+
+def hemisphere_of(path: Path) -> str:
+    """``left`` or ``right`` from a file's name; InputError when the name does not say."""
+    name = Path(path).name
+    left, right = bool(_LEFT.search(name)), bool(_RIGHT.search(name))
+    if left == right:
+        raise InputError("cannot tell the hemisphere from the file name: name it lh.* / rh.* (FreeSurfer) or "
+                         "*.L.* / *.R.* / *hemi-L* / *hemi-R* (GIFTI, BIDS)", path)
+    return "left" if left else "right"
 
 
 def study_mesh(meta: dict) -> str | None:
@@ -89,7 +104,7 @@ def check_surface_voxels(voxels: dict, meta: dict, vox_file: Path, meta_file: Pa
 
 @dataclass(frozen=True)
 class Hemisphere:
-    """One hemisphere's meshes: midthickness (mm), inflated, flat patch, sulcal depth."""
+    """One hemisphere's meshes: midthickness (mm), flat patch, sulcal depth; inflated where drawn from it."""
 
     midthickness: np.ndarray  # (n, 3) mean of pial and white, MNI mm
     pial: np.ndarray
@@ -98,6 +113,7 @@ class Hemisphere:
     flat: np.ndarray  # (n, 2) flat patch positions, mm, before the side-by-side shift
     flat_faces: np.ndarray  # (g, 3) faces of the flat patch (the medial wall is cut out)
     sulc: np.ndarray  # (n,) sulcal depth (positive in sulci)
+    inflated: np.ndarray | None = None  # (n, 3) on a native mesh (the templates' inflated views are nilearn's)
 
     @property
     def on_patch(self) -> np.ndarray:

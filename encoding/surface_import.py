@@ -1,4 +1,5 @@
-"""``p2v import --surface MESH``: per-hemisphere betas on a template mesh + order tables + ROI labels -> a surface study.
+"""``p2v import --surface MESH``: per-hemisphere betas on a template or the user's mesh + order tables + ROI labels
+-> a surface study.
 
 The surface twin of :mod:`encoding.importing` (same order tables, stimuli,
 categories and ``--overlap`` rule), writing the study of :mod:`encoding.surface`:
@@ -15,9 +16,12 @@ categories and ``--overlap`` rule), writing the study of :mod:`encoding.surface`
   (``.npy``, GIFTI, MGH: nonzero vertices).
 * **Vertices** are the union of the ROIs, left hemisphere first, by vertex
   index; ``x, y`` their flat positions (:func:`encoding.surface.flat_xy`).
+* **The mesh**: a template (``fsaverage5``, ``fsaverage6``, ``fsaverage``: nilearn's), or ``native`` with
+  ``mesh_files``, the user's surfaces (:mod:`encoding.native_mesh`): read and checked first, the vertex counts
+  theirs, copied into the study's ``mesh/`` as GIFTI.
 
-Every check that needs no beta comes first (:func:`check_surface_import`): each
-file's hemisphere, both hemispheres present, each beta file's vertex count
+Every check that needs no beta comes first (:func:`check_surface_import`): a
+native mesh's files, each file's hemisphere, both hemispheres present, each beta file's vertex count
 against the mesh, the same number of presentations in both hemispheres, label
 vertex indices in range, overlaps, the order tables and stimuli; only then
 :func:`read_betas` reads the data. GIFTI's sizes come from its XML attributes
@@ -25,9 +29,9 @@ vertex indices in range, overlaps, the order tables and stimuli; only then
 """
 from __future__ import annotations
 
-import re
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Sequence
 
@@ -36,20 +40,8 @@ import numpy as np
 from .errors import InputError
 from .importing import OVERLAP_RULES, read_order, read_stimuli, resolve_overlaps
 from .study import Study, read_categories, save_study
-from .surface import HEMIS, MESHES, flat_xy, load_mesh
-
-_LEFT = re.compile(r"(^lh\.)|(\.L\.)|(hemi-L)")
-_RIGHT = re.compile(r"(^rh\.)|(\.R\.)|(hemi-R)")
-
-
-def hemisphere_of(path: Path) -> str:
-    """``left`` or ``right`` from a file's name; InputError when the name does not say."""
-    name = Path(path).name
-    left, right = bool(_LEFT.search(name)), bool(_RIGHT.search(name))
-    if left == right:
-        raise InputError("cannot tell the hemisphere from the file name: name it lh.* / rh.* (FreeSurfer) or "
-                         "*.L.* / *.R.* / *hemi-L* / *hemi-R* (GIFTI, BIDS)", path)
-    return "left" if left else "right"
+from .native_mesh import NativeMesh, native_mesh_files, read_native_mesh, write_native_mesh
+from .surface import HEMIS, MESHES, NATIVE, flat_xy, hemisphere_of, load_mesh
 
 
 @dataclass
@@ -254,16 +246,29 @@ class SurfacePlan:
     stimuli: dict[str, np.ndarray]
     volumes: dict[str, list[list[int]]]
     categories: object
+    native: NativeMesh | None = None  # the user's mesh, with mesh "native"
+
+
+def _mesh_counts(mesh: str, mesh_files) -> tuple[dict[str, int], NativeMesh | None]:
+    """Vertices per hemisphere of ``mesh``, and the user's mesh read from ``mesh_files`` where it is native."""
+    if mesh == NATIVE:
+        native = read_native_mesh(mesh_files or [])
+        return native.n_vertices, native
+    if mesh not in MESHES:
+        raise InputError(f"--surface must be one of {', '.join([*MESHES, NATIVE])}, got {mesh!r}")
+    if mesh_files:
+        raise InputError(f"--mesh-files goes with --surface native; the {mesh} mesh is nilearn's")
+    return {h: MESHES[mesh] for h in HEMIS}, None
 
 
 def check_surface_import(mesh: str, betas_train, betas_test, order_train, order_test, stimuli_train, stimuli_test,
-                         roi_specs, out: Path, force: bool, overlap: str = "error", categories=None) -> SurfacePlan:
+                         roi_specs, out: Path, force: bool, overlap: str = "error", categories=None,
+                         mesh_files=None) -> SurfacePlan:
     """Every check that reads no beta (module docstring), in the order a typo is likeliest found."""
     if out.exists() and not force:
         raise InputError("already exists; pass --force to overwrite", out)
-    if mesh not in MESHES:
-        raise InputError(f"--surface must be one of {', '.join(MESHES)}, got {mesh!r}")
-    counts = {h: MESHES[mesh] for h in HEMIS}
+    counts, native = _mesh_counts(mesh, mesh_files)
+    on = "the native mesh" if native is not None else mesh
     sources = {}
     for split, files in (("train", betas_train), ("test", betas_test)):
         if not files:
@@ -275,7 +280,7 @@ def check_surface_import(mesh: str, betas_train, betas_test, order_train, order_
                 raise InputError(f"no {h}-hemisphere {split} betas among {', '.join(Path(f).name for f in files)}")
             for s in sources[split][h]:
                 if s.n_vertices != counts[h]:
-                    raise InputError(f"has {s.n_vertices} vertices, the {h} hemisphere of {mesh} has {counts[h]}",
+                    raise InputError(f"has {s.n_vertices} vertices, the {h} hemisphere of {on} has {counts[h]}",
                                      s.path)
         n = {h: sum(s.n_presentations for s in sources[split][h]) for h in HEMIS}
         if n["left"] != n["right"]:
@@ -292,8 +297,9 @@ def check_surface_import(mesh: str, betas_train, betas_test, order_train, order_
                          f"{stimuli['train'].shape[1:3]}", Path(stimuli_test))
     labels = None if categories is None else read_categories(Path(categories), len(stimuli["train"]),
                                                               len(stimuli["test"]))
-    load_mesh(mesh)  # the flat positions need it: a missing nilearn is said here, before the betas
-    return SurfacePlan(mesh, sources, rois, stimuli, volumes, labels)
+    if native is None:
+        load_mesh(mesh)  # the flat positions need it: a missing nilearn is said here, before the betas
+    return SurfacePlan(mesh, sources, rois, stimuli, volumes, labels, native)
 
 
 def surface_responses(plan: SurfacePlan, split: str) -> np.ndarray:
@@ -315,17 +321,18 @@ def surface_responses(plan: SurfacePlan, split: str) -> np.ndarray:
 
 def import_surface_study(mesh: str, betas_train, betas_test, order_train, order_test, stimuli_train, stimuli_test,
                          roi_masks, out, name=None, subject: str = "", force: bool = False, overlap: str = "error",
-                         categories=None) -> Study:
+                         categories=None, mesh_files=None) -> Study:
     """Build a surface study directory (module docstring); InputError, one line, for any bad hand-over."""
     out = Path(out)
     plan = check_surface_import(mesh, betas_train, betas_test, order_train, order_test, stimuli_train,
-                                stimuli_test, roi_masks, out, force, overlap, categories)
+                                stimuli_test, roi_masks, out, force, overlap, categories, mesh_files)
     rois = plan.rois
     if rois.overlap["vertices"]:
         kept = "given to the ROI listed first" if overlap == "first" else "left out"
         print(f"note: {rois.overlap['vertices']} vertex(es) lie in more than one ROI: {kept} (--overlap {overlap})")
     responses = {split: surface_responses(plan, split) for split in ("train", "test")}  # only now the betas
-    x, y = flat_xy(load_mesh(mesh), rois.hemi, rois.vertex)
+    native = plan.native
+    x, y = flat_xy(load_mesh(mesh) if native is None else native.hemispheres, rois.hemi, rois.vertex)
     voxels = {"voxel": np.arange(len(rois.vertex)), "roi": rois.roi, "x": x, "y": y, "hemi": rois.hemi,
               "vertex": rois.vertex}
     study = Study(
@@ -333,14 +340,30 @@ def import_surface_study(mesh: str, betas_train, betas_test, order_train, order_
         stimuli_train=plan.stimuli["train"], stimuli_test=plan.stimuli["test"],
         responses_train=responses["train"], responses_test=responses["test"], voxels=voxels,
         categories=plan.categories,
-        metadata={"mesh": mesh, "source": "p2v import --surface", "roi_overlap": rois.overlap,
-                  "flatmap": f"the {mesh} flat patch (nilearn), hemispheres side by side",
+        metadata={"mesh": mesh, **(_native_metadata(native, mesh_files) if native is not None else {}),
+                  "source": "p2v import --surface", "roi_overlap": rois.overlap,
+                  "flatmap": _flatmap_note(mesh, native),
                   "betas_train": [str(s.path) for h in HEMIS for s in plan.sources["train"][h]],
                   "betas_test": [str(s.path) for h in HEMIS for s in plan.sources["test"][h]],
                   "order_train": str(order_train), "order_test": str(order_test), "roi_files": rois.files},
     )
-    save_study(study, out, force=force)
+    save_study(study, out, force=force, write_more=None if native is None else partial(write_native_mesh, native))
     counts = ", ".join(f"{n} {int((rois.roi == n).sum())}" for n in rois.names)
-    print(f"imported {out}: {study.n_voxels} vertices on {mesh} ({counts}); train {study.n_train} images x "
+    on = mesh if native is None else f"the native mesh ({native.n_vertices['left']} + {native.n_vertices['right']})"
+    print(f"imported {out}: {study.n_voxels} vertices on {on} ({counts}); train {study.n_train} images x "
           f"{study.responses_train.shape[0]} repeats, test {study.n_test} images x {study.responses_test.shape[0]} repeats")
     return study
+
+
+def _native_metadata(native: NativeMesh, mesh_files) -> dict:
+    """``study.json``'s record of a native mesh: its vertex counts, its files in the study, where they came from."""
+    return {"n_vertices": native.n_vertices, "mesh_files": native_mesh_files(native),
+            "mesh_sources": [str(f) for f in mesh_files]}
+
+
+def _flatmap_note(mesh: str, native: NativeMesh | None) -> str:
+    if native is None:
+        return f"the {mesh} flat patch (nilearn), hemispheres side by side"
+    if native.has_flat:
+        return "the native mesh's flat surface, hemispheres side by side"
+    return "no flat surface: the native inflated surface seen from the side, hemispheres side by side"

@@ -49,7 +49,11 @@ def cmd_import(a):
     if a.surface is not None:
         from encoding.surface_import import import_surface_study
 
-        run = partial(import_surface_study, a.surface)
+        run = partial(import_surface_study, a.surface, mesh_files=a.mesh_files)
+    elif a.mesh_files:
+        from encoding.errors import InputError
+
+        raise InputError("--mesh-files goes with --surface native")
     else:
         from encoding.importing import import_study as run
     run(
@@ -214,9 +218,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--roi", required=True, nargs="+", metavar="NAME=MASK.nii.gz",
                    help="with --surface: NAME=FILE[,FILE...] of FreeSurfer .label, .annot:LABEL, GIFTI "
                         ".label.gii:LABEL or per-vertex masks, hemisphere from the name (lh./rh., .L./.R.)")
-    p.add_argument("--surface", default=None, choices=["fsaverage5", "fsaverage6", "fsaverage"],
+    p.add_argument("--surface", default=None, choices=["fsaverage5", "fsaverage6", "fsaverage", "native"],
                    help="betas on this mesh, per hemisphere (GIFTI, MGH/MGZ or .npy vertices x presentations, "
-                        "hemisphere from the file name): a surface study (docs/surface.md)")
+                        "hemisphere from the file name): a surface study (docs/surface.md); native: the mesh of "
+                        "--mesh-files")
+    p.add_argument("--mesh-files", nargs="+", type=Path, default=None, metavar="FILE",
+                   help="with --surface native: per hemisphere a midthickness or pial and an inflated surface, "
+                        "optionally white, flat (GIFTI at z = 0 or a FreeSurfer flat patch) and sulc; FreeSurfer "
+                        "geometry or GIFTI .surf.gii, hemisphere and kind from the name (lh.pial, rh.inflated, "
+                        "*.L.flat.surf.gii); copied into the study")
     p.add_argument("--overlap", default="error", choices=["error", "first", "drop"],
                    help="a voxel in several ROI masks: refuse (default), give it to the ROI listed first, or drop it")
     p.add_argument("--categories", type=Path, default=None, metavar="TSV",

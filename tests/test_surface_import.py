@@ -1,7 +1,8 @@
-"""``p2v import --surface``: GIFTI / MGH / npy betas and .label / .annot ROIs in, exactly; bad hand-overs refused
-in one line before any beta is read."""
+"""``p2v import --surface``: GIFTI / MGH / npy betas and .label / .annot ROIs in, exactly, on a template or a native
+mesh; bad hand-overs refused in one line before any beta is read."""
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import nibabel as nib
@@ -9,8 +10,11 @@ import numpy as np
 import pytest
 
 import encoding.surface_import
+from encoding.native_mesh import load_native_mesh
 from encoding.study import load_study
+from encoding.surface import HEMI_GAP
 from encoding.tsv import write_tsv
+from native_handover import native_argv, native_handover, patch_faces, write_gifti_surface, write_patch
 from p2v.cli import main
 
 pytest.importorskip("nilearn")  # the flat positions come from nilearn's fsaverage5
@@ -141,13 +145,18 @@ def test_bad_surface_hand_over_is_refused_before_any_beta_is_read(handover, monk
     else:
         (root / "test_left.npy").write_bytes((root / "lh.test.npy").read_bytes())
         change["--betas-test"] = [str(root / "test_left.npy"), str(h["files"]["test"][1])]
+    assert_refused_before_betas(argv(h, root / "S", **change), root, expect, monkeypatch, capsys)
+
+
+def assert_refused_before_betas(words, root, expect, monkeypatch, capsys):
+    """``p2v`` with ``words`` exits 2 with one line holding ``expect``, no beta read, nothing written in ``root``."""
 
     def no_betas(*args, **kwargs):
         raise AssertionError("a beta was read before the inputs were checked")
 
     monkeypatch.setattr(encoding.surface_import, "read_betas", no_betas)
     before = sorted(p.name for p in root.iterdir())
-    assert main(argv(h, root / "S", **change)) == 2
+    assert main(words) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and expect in err and "AssertionError" not in err, err
     assert sorted(p.name for p in root.iterdir()) == before  # nothing written
@@ -162,3 +171,148 @@ def test_a_gifti_of_one_2d_array_and_one_of_arrays_per_presentation_read_alike(t
         source = encoding.surface_import.beta_source(path)
         assert (source.hemi, source.n_vertices, source.n_presentations) == (hemi, 50, 4)
         np.testing.assert_array_equal(encoding.surface_import.read_betas(source), data)
+
+
+# ---------------------------------------------------------------- a native mesh (tests/native_handover.py)
+
+
+@pytest.fixture
+def native(tmp_path):
+    return native_handover(tmp_path)
+
+
+def test_native_mesh_import_round_trip_is_exact_and_the_study_holds_its_mesh(native):
+    h = native
+    root = h["root"]
+    assert main(native_argv(h, root / "S")) == 0
+    study = load_study(root / "S")
+    meta = json.loads((root / "S" / "study.json").read_text())
+    assert meta["mesh"] == "native" and meta["n_vertices"] == {"left": 642, "right": 162}
+    hemi = np.asarray(study.voxels["hemi"]).astype(str)
+    vertex = np.asarray(study.voxels["vertex"]).astype(int)
+    for side in ("left", "right"):
+        for name, vertices in h["rois"].items():
+            np.testing.assert_array_equal(vertex[(hemi == side) & (study.roi == name)], vertices[side])
+    for split, resp in (("train", study.responses_train), ("test", study.responses_test)):
+        order = h["order"][split]
+        for n in range(resp.shape[1]):
+            for r, t in enumerate(np.flatnonzero(order == n)):
+                want = np.array([h["betas"][split][s][v, t] for s, v in zip(hemi, vertex)])
+                np.testing.assert_array_equal(resp[r, n], want)
+    # the mesh is in the study, as GIFTI, exactly: the originals can go
+    for side, prefix in (("left", "lh"), ("right", "rh")):
+        s = h["surfaces"][side]
+        for kind in ("pial", "inflated"):
+            image = nib.load(root / "S" / "mesh" / f"{prefix}.{kind}.surf.gii")
+            np.testing.assert_array_equal(image.darrays[0].data, s[kind])
+            np.testing.assert_array_equal(image.darrays[1].data, s["faces"])
+        flat = nib.load(root / "S" / "mesh" / f"{prefix}.flat.surf.gii")
+        np.testing.assert_array_equal(flat.darrays[0].data[s["patch"]], s["flat"][s["patch"]])
+        np.testing.assert_array_equal(np.sort(flat.darrays[1].data, axis=0), np.sort(patch_faces(s), axis=0))
+    for f in [*h["mesh_files"]["left"].values(), *h["mesh_files"]["right"].values()]:
+        f.unlink()
+    mesh = load_native_mesh(study)
+    assert mesh.has_flat and mesh.n_vertices == {"left": 642, "right": 162}
+    # x, y: each vertex's flat position, one shift per hemisphere, the hemispheres apart
+    x, y = np.asarray(study.voxels["x"], float), np.asarray(study.voxels["y"], float)
+    for side in ("left", "right"):
+        at = h["surfaces"][side]["flat"][vertex[hemi == side]]
+        np.testing.assert_allclose(y[hemi == side], at[:, 1], atol=1e-5)
+        assert np.ptp(x[hemi == side] - at[:, 0]) < 1e-4
+        np.testing.assert_array_equal(mesh.hemispheres[side].inflated, h["surfaces"][side]["inflated"])
+    assert x[hemi == "left"].max() < -HEMI_GAP / 2 + 1e-6 < HEMI_GAP / 2 - 1e-6 < x[hemi == "right"].min()
+
+
+def _native_bad(h, bad) -> dict:
+    """The options of the bad native hand-over ``bad`` (files written here)."""
+    root, left, right = h["root"], h["mesh_files"]["left"], h["mesh_files"]["right"]
+    surfaces = h["surfaces"]
+    mesh = [*left.values(), *right.values()]
+
+    def swap(old, new):
+        return {"--mesh-files": [str(new if p == old else p) for p in mesh]}
+
+    if bad == "vertex counts differ":  # the right hemisphere's inflated sphere given as the left's
+        nib.freesurfer.write_geometry(root / "x" / "lh.inflated", surfaces["right"]["inflated"],
+                                      surfaces["right"]["faces"])
+        return swap(left["inflated"], root / "x" / "lh.inflated")
+    if bad == "face index out of range":
+        faces = surfaces["left"]["faces"].copy()
+        faces[7, 1] = 642
+        nib.freesurfer.write_geometry(root / "x" / "lh.inflated", surfaces["left"]["inflated"], faces)
+        return swap(left["inflated"], root / "x" / "lh.inflated")
+    if bad == "another triangulation":
+        nib.freesurfer.write_geometry(root / "x" / "lh.inflated", surfaces["left"]["inflated"],
+                                      surfaces["left"]["faces"][:, [0, 2, 1]])
+        return swap(left["inflated"], root / "x" / "lh.inflated")
+    if bad == "patch index out of range":
+        s = surfaces["left"]
+        write_patch(root / "x" / "lh.full.flat.patch.3d", np.append(s["patch"], 642), np.zeros((len(s["patch"]) + 1, 3)),
+                    np.zeros(len(s["patch"]) + 1, bool))
+        return swap(left["flat"], root / "x" / "lh.full.flat.patch.3d")
+    if bad == "flat surface not flat":
+        s = surfaces["right"]
+        write_gifti_surface(root / "x" / "sub-01_hemi-R_flat.surf.gii", s["pial"], patch_faces(s))
+        return swap(right["flat"], root / "x" / "sub-01_hemi-R_flat.surf.gii")
+    if bad == "betas vs mesh":
+        np.save(root / "x" / "lh.test.npy", np.zeros((162, 6), np.float32))
+        return {"--betas-test": [str(root / "x" / "lh.test.npy"), str(h["files"]["test"][1])]}
+    if bad == "label out of range":
+        write_label(root / "lh.V1.label", [3, 642])
+        return {"--roi": [f"V1={root / 'lh.V1.label'}"]}
+    if bad == "missing hemisphere":
+        return {"--mesh-files": [str(p) for p in left.values()]}
+    if bad == "no inflated surface":
+        return {"--mesh-files": [str(p) for p in mesh if p != right["inflated"]]}
+    if bad == "one flat surface":
+        return {"--mesh-files": [str(p) for p in mesh if p != left["flat"]]}
+    if bad == "kind not in the name":
+        (root / "x" / "lh.surface.gii").write_bytes(left["pial"].read_bytes())
+        return swap(left["pial"], root / "x" / "lh.surface.gii")
+    if bad == "no mesh files":
+        return {"--mesh-files": []}
+    assert bad == "mesh files with a template"
+    return {"--surface": ["fsaverage5"]}
+
+
+@pytest.mark.parametrize("bad, expect", [
+    ("vertex counts differ", "lh.inflated: has 162 vertices, lh.pial has 642"),
+    ("face index out of range", "lh.inflated: face indices 0..642 fall outside its 642 vertices (0..641)"),
+    ("another triangulation", "its faces are not those of lh.pial"),
+    ("patch index out of range", "patch vertex indices 0..642 fall outside the mesh's 0..641"),
+    ("flat surface not flat", "is not flat: its patch spans"),
+    ("betas vs mesh", "has 162 vertices, the left hemisphere of the native mesh has 642"),
+    ("label out of range", "fall outside the left hemisphere's 0..641"),
+    ("missing hemisphere", "no right-hemisphere mesh files among lh.pial, lh.inflated"),
+    ("no inflated surface", "the right hemisphere needs a midthickness or pial surface and an inflated one"),
+    ("one flat surface", "a flat surface for the right hemisphere but none for the left"),
+    ("kind not in the name", "cannot tell which surface this is from its name"),
+    ("no mesh files", "--surface native needs --mesh-files"),
+    ("mesh files with a template", "--mesh-files goes with --surface native"),
+])
+def test_bad_native_mesh_hand_over_is_refused_before_any_beta_is_read(native, monkeypatch, capsys, bad, expect):
+    h = native
+    (h["root"] / "x").mkdir()
+    change = _native_bad(h, bad)
+    assert_refused_before_betas(native_argv(h, h["root"] / "S", **change), h["root"], expect, monkeypatch, capsys)
+
+
+def test_mesh_files_without_a_surface_are_refused(native, capsys):
+    argv = native_argv(native, native["root"] / "S")
+    at = argv.index("--surface")
+    assert main(argv[:at] + argv[at + 2:]) == 2
+    assert "--mesh-files goes with --surface native" in capsys.readouterr().err
+
+
+def test_a_native_mesh_without_a_flat_surface_places_vertices_on_the_inflated_side_view(native):
+    h = native
+    mesh = [p for side in ("left", "right") for k, p in h["mesh_files"][side].items() if k != "flat"]
+    assert main(native_argv(h, h["root"] / "S", **{"--mesh-files": [str(p) for p in mesh]})) == 0
+    study = load_study(h["root"] / "S")
+    assert not load_native_mesh(study).has_flat
+    assert sorted(study.metadata["mesh_files"]["left"]) == ["inflated", "pial"]
+    hemi = np.asarray(study.voxels["hemi"]).astype(str)
+    vertex = np.asarray(study.voxels["vertex"]).astype(int)
+    y = np.asarray(study.voxels["y"], float)
+    for side in ("left", "right"):  # seen from the side: y is the inflated surface's z
+        np.testing.assert_allclose(y[hemi == side], h["surfaces"][side]["inflated"][vertex[hemi == side], 2], atol=1e-5)
