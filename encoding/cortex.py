@@ -19,6 +19,9 @@ nearest the ROI's centroid there.
 Two sources: a surface study's own vertices (:func:`study_cortex`), and an MNI152
 volume study projected onto fsaverage5 (:func:`projected_cortex`, nilearn's
 ``vol_to_surf`` between the white and pial surfaces, as :mod:`encoding.brain`).
+A study on its own ("native") mesh is drawn on that mesh, read from the study
+(:func:`write_native_cortex`): its flat surface where it has one, its inflated
+surface always.
 """
 from __future__ import annotations
 
@@ -28,7 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from .flatmap import FlatmapData, accuracy_colors, accuracy_vmax, layer_colors
-from .surface import HEMIS, Hemisphere, flat_offsets
+from .surface import HEMIS, NATIVE, Hemisphere, flat_offsets
 from .figures import roi_label_positions
 
 SULCUS_GREY, GYRUS_GREY = 0.80, 0.92
@@ -279,24 +282,42 @@ def inflated_values(cortex: CortexData, n_vertices: dict[str, int]) -> dict[str,
     return out
 
 
-def write_cortex_figures(cortex: CortexData, mesh: dict[str, Hemisphere], out: str | Path, name: str = "") -> list[str]:
-    """``flat_accuracy`` and ``flat_best_layer`` (PNG, SVG) and ``inflated_{test_r,best_space}.png`` into ``out``."""
+def inflated_surfaces(mesh: dict[str, Hemisphere]):
+    """The (meshes, sulcal depth) pair :func:`encoding.brain.plot_surface` takes, from our inflated surfaces."""
+    from nilearn.surface import InMemoryMesh, PolyMesh, SurfaceImage
+
+    inflated = PolyMesh(**{h: InMemoryMesh(mesh[h].inflated, mesh[h].faces) for h in HEMIS})
+    return {"inflated": inflated}, SurfaceImage(inflated, {h: np.asarray(mesh[h].sulc, float) for h in HEMIS})
+
+
+def write_cortex_figures(cortex: CortexData, mesh: dict[str, Hemisphere], out: str | Path, name: str = "",
+                         flat: bool = True, inflated: bool = True) -> list[str]:
+    """``flat_accuracy`` and ``flat_best_layer`` (PNG, SVG) and ``inflated_{test_r,best_space}.png`` into ``out``.
+
+    The inflated views are drawn on the hemispheres' own ``inflated`` surfaces where they have them (a native
+    mesh), else on nilearn's fsaverage5.
+    """
     from . import brain
 
     out = Path(out)
     prefix = f"{name}: " if name else ""
+    on = "the native mesh" if cortex.mesh == NATIVE else cortex.mesh
     files = []
     for stem, draw, label in (("flat_accuracy", plot_cortex_accuracy, "prediction accuracy (test r)"),
                               ("flat_best_layer", plot_cortex_layer, "best space per vertex")):
-        fig = draw(cortex, mesh, title=f"{prefix}{label} on {cortex.mesh} (left | right hemisphere)")
+        if not flat:
+            break
+        fig = draw(cortex, mesh, title=f"{prefix}{label} on {on} (left | right hemisphere)")
         for ext in ("png", "svg"):
             fig.savefig(out / f"{stem}.{ext}", dpi=150)
             files.append(f"{stem}.{ext}")
+    if not inflated:
+        return files
     data = cortex.data
     surf = inflated_values(cortex, {h: len(mesh[h].flat) for h in HEMIS})
     maps = brain.BrainMaps(space=cortex.mesh, how=cortex.source, test_r=None, best_space=None, drawn=data.stationary,
                            spaces=list(data.spaces), vmax=accuracy_vmax(data.test_r))
-    fsaverage = brain.fsaverage5()
+    fsaverage = inflated_surfaces(mesh) if mesh["left"].inflated is not None else brain.fsaverage5()
     for which in brain.MAPS:
         fig = brain.plot_surface(maps, which, surf=surf, fsaverage=fsaverage,
                                  title=f"{prefix}{'test r' if which == 'test_r' else 'best space'} on the inflated "
@@ -307,7 +328,8 @@ def write_cortex_figures(cortex: CortexData, mesh: dict[str, Hemisphere], out: s
 
 
 def write_flat_cortex(data: FlatmapData, study, out: str | Path, name: str = "") -> dict:
-    """The cortex figures of a surface study on fsaverage5 or of an MNI152 volume study projected there.
+    """The cortex figures of a surface study on fsaverage5 or of an MNI152 volume study projected there; a study on
+    its own mesh is drawn there (:func:`write_native_cortex`).
 
     Returns what to record in ``figures.json``: ``{"mesh", "source", "files", "n_vertices"}``, or
     ``{"skipped": reason}`` (printed, unless the study is a volume study outside MNI152).
@@ -319,8 +341,12 @@ def write_flat_cortex(data: FlatmapData, study, out: str | Path, name: str = "")
         space, how = brain.standard_space(study)
         if space is None:
             return {"skipped": f"not a surface study, and not MNI152 ({how})"}
+    elif study.mesh == NATIVE and study.metadata.get("mesh_files"):
+        return write_native_cortex(data, study, out, name=name)
     elif study.mesh != "fsaverage5":
         reason = f"cortex flatmaps are drawn on fsaverage5; this study is on {study.mesh}"
+        if study.mesh == NATIVE:
+            reason += ' with no "mesh_files" in study.json (p2v import --surface native --mesh-files copies them in)'
         print(f"cortex flatmaps skipped: {reason}")
         return {"skipped": reason}
     missing = brain.without_nilearn("cortex flatmaps")
@@ -334,3 +360,31 @@ def write_flat_cortex(data: FlatmapData, study, out: str | Path, name: str = "")
     files = write_cortex_figures(cortex, mesh, out, name=name)
     print(f"cortex flatmaps ({cortex.source}): {', '.join(files)}")
     return {"mesh": cortex.mesh, "source": cortex.source, "files": files, "n_vertices": int(len(cortex.vertex))}
+
+
+def write_native_cortex(data: FlatmapData, study, out: str | Path, name: str = "") -> dict:
+    """The cortex figures of a study on its own mesh (``study.json``'s ``"mesh_files"``).
+
+    The flatmaps where the mesh has a flat surface (else one line says they were skipped, and why), the inflated
+    views where nilearn is installed (else one line); figures.json's record as :func:`write_flat_cortex`'s, with
+    ``flat_skipped`` / ``inflated_skipped`` where either was.
+    """
+    from . import brain
+    from .native_mesh import load_native_mesh
+
+    native = load_native_mesh(study)
+    cortex = study_cortex(data, study.voxels["hemi"], study.voxels["vertex"], NATIVE)
+    record = {"mesh": NATIVE, "source": cortex.source}
+    if not native.has_flat:
+        reason = ("the study's native mesh has no flat surface (give one to p2v import --mesh-files: "
+                  "*.flat.surf.gii at z = 0, or a FreeSurfer flat patch)")
+        print(f"cortex flatmap skipped: {reason}")
+        record["flat_skipped"] = reason
+    missing = brain.without_nilearn("inflated views")
+    if missing:
+        record["inflated_skipped"] = missing["skipped"]
+    files = write_cortex_figures(cortex, native.hemispheres, out, name=name, flat=native.has_flat,
+                                 inflated=not missing)
+    if files:
+        print(f"cortex figures ({cortex.source}, native mesh): {', '.join(files)}")
+    return record | {"files": files, "n_vertices": int(len(cortex.vertex))}

@@ -343,3 +343,107 @@ def test_simulate_on_fsaverage5_without_nilearn_is_one_line_before_any_work(tmp_
         assert not out.exists()
     finally:
         load_mesh.cache_clear()
+
+
+# ---------------------------------------------------------------- a study on its own mesh (tests/native_handover.py)
+
+
+NATIVE_BEST = {"V1": "conv1", "FFA": "conv5"}
+
+
+def _native_study(root, flat: bool = True):
+    """A native-mesh study imported from tests/native_handover.py (with or without its flat surfaces), a fake fit."""
+    from native_handover import native_argv, native_handover
+    from p2v.cli import main
+
+    h = native_handover(root)
+    mesh = [p for side in ("left", "right") for k, p in h["mesh_files"][side].items() if flat or k != "flat"]
+    assert main(native_argv(h, root / "S", **{"--mesh-files": [str(p) for p in mesh]})) == 0
+    study = load_study(root / "S")
+    rng = np.random.default_rng(4)
+    v, roi = study.n_voxels, np.asarray(study.roi)
+    stationary = rng.random(v) < 0.8
+    best = np.array([NATIVE_BEST[r] for r in roi], dtype=object)
+    fit = write_fake_fit(root / "FIT", root / "S", roi, stationary, rng.uniform(0.35, 0.6, v), best, np.ones(v, bool),
+                         SPACES, rng)
+    return dict(study=study, fit=fit, stationary=stationary, best=best)
+
+
+@pytest.fixture(scope="module")
+def native_study(tmp_path_factory):
+    return _native_study(tmp_path_factory.mktemp("native"))
+
+
+def test_figures_on_a_native_mesh_put_each_layer_colour_at_its_flat_position(native_study, tmp_path):
+    from encoding.native_mesh import load_native_mesh
+    from p2v.figures import write_figures
+
+    paths = write_figures(native_study["fit"], tmp_path / "FIG")
+    record = json.loads((paths.out / "figures.json").read_text())["cortex"]
+    assert record["mesh"] == "native" and set(record["files"]) == {
+        "flat_accuracy.png", "flat_accuracy.svg", "flat_best_layer.png", "flat_best_layer.svg", "inflated_test_r.png",
+        "inflated_best_space.png"}
+    for name in record["files"]:
+        if name.endswith(".png"):
+            assert matplotlib.image.imread(paths.out / name)[..., :3].var() > 1e-3, name
+    image = matplotlib.image.imread(paths.out / "flat_best_layer.png")[..., :3]
+    # the same figure drawn here, on the study's own mesh, says where each flat position lies in the PNG
+    study = native_study["study"]
+    data = flatmap_data(load_fit(native_study["fit"]), study.voxels["x"], study.voxels["y"], rois=study.rois)
+    c = cortex.study_cortex(data, study.voxels["hemi"], study.voxels["vertex"], "native")
+    fig = cortex.plot_cortex_layer(c, load_native_mesh(study).hemispheres,
+                                   title="FIT: best space per vertex on the native mesh (left | right hemisphere)")
+    fig.set_dpi(150)
+    FigureCanvasAgg(fig).draw()
+    (ax,) = [a for a in fig.axes if a.get_label() == "cortex flat"]
+    px = ax.transData.transform(np.column_stack([data.x, data.y]))
+    cols, rows = px[:, 0].astype(int), (image.shape[0] - px[:, 1]).astype(int)
+    labels = [t.get_window_extent() for t in ax.texts]
+    free = np.array([not any(b.x0 - 6 <= p[0] <= b.x1 + 6 and b.y0 - 6 <= p[1] <= b.y1 + 6 for b in labels) for p in px])
+    fitted = native_study["stationary"]
+    assert (free & fitted).sum() > 30 and (free & ~fitted).sum() > 5
+    palette = layer_palette(SPACES)
+
+    def around(v):
+        return image[rows[v] - 2:rows[v] + 3, cols[v] - 2:cols[v] + 3]
+
+    for v in np.flatnonzero(free):
+        want = palette[SPACES.index(native_study["best"][v])] if fitted[v] else NOT_FITTED_GREY
+        assert _near(around(v), want, tol=0.03).any(), (v, study.voxels["hemi"][v], study.voxels["vertex"][v])
+    # and the other layer's colour is not there: the vertices' cells, not their neighbours'
+    for v in np.flatnonzero(free & fitted):
+        other = "conv5" if native_study["best"][v] == "conv1" else "conv1"
+        assert not _near(image[rows[v], cols[v]][None, None], palette[SPACES.index(other)], tol=0.03).any(), v
+
+
+def test_a_native_mesh_without_a_flat_surface_gets_its_inflated_views_and_one_line(tmp_path, capsys):
+    from p2v.figures import write_figures
+
+    native = _native_study(tmp_path, flat=False)
+    capsys.readouterr()
+    paths = write_figures(native["fit"], tmp_path / "FIG")
+    lines = [line for line in capsys.readouterr().out.splitlines() if "skipped" in line]
+    assert len(lines) == 1 and "cortex flatmap skipped: the study's native mesh has no flat surface" in lines[0]
+    record = json.loads((paths.out / "figures.json").read_text())["cortex"]
+    assert record["files"] == ["inflated_test_r.png", "inflated_best_space.png"] and "flat_skipped" in record
+    assert not list(paths.out.glob("flat_*"))
+    for name in record["files"]:
+        assert matplotlib.image.imread(paths.out / name)[..., :3].var() > 1e-3, name
+
+
+def test_a_native_mesh_without_nilearn_draws_the_flatmap_and_skips_the_inflated_views(native_study, tmp_path,
+                                                                                      no_nilearn, capsys):
+    from p2v.figures import write_figures
+
+    paths = write_figures(native_study["fit"], tmp_path / "FIG")
+    lines = [line for line in capsys.readouterr().out.splitlines() if "skipped" in line]
+    assert lines == ['inflated views skipped: nilearn is not installed (pip install "pixels2voxels[brain]")']
+    assert (paths.out / "flat_best_layer.png").exists() and not list(paths.out.glob("inflated_*"))
+
+
+def test_the_sulcal_proxy_has_the_sign_of_freesurfers_sulcal_depth(mesh):
+    from encoding.native_mesh import sulcal_proxy
+
+    for h in ("left", "right"):
+        proxy = sulcal_proxy(mesh[h].midthickness, mesh[h].faces)
+        assert np.mean(np.sign(proxy) == np.sign(mesh[h].sulc)) > 0.8, h
