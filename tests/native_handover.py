@@ -4,7 +4,7 @@ Each hemisphere is a bumpy icosphere (left 642 vertices, right 162: native meshe
 inflated surface the smooth sphere, its flat surface the stereographic projection of the sphere's lower cap (the
 vertices below z = 0.5): the left one as a FreeSurfer binary patch, the right one as a GIFTI flat surface (its
 vertices off the patch lifted off z = 0, as nilearn's are, which a reader must ignore). Surfaces are written as
-FreeSurfer geometry (left) and GIFTI (right).
+FreeSurfer geometry (left, with its sulcal depth) and GIFTI (right, without).
 """
 from __future__ import annotations
 
@@ -103,6 +103,9 @@ def write_mesh_files(root: Path) -> tuple[dict, dict[str, dict[str, Path]]]:
     border[s["faces"][inside[s["faces"]].any(axis=1) & ~inside[s["faces"]].all(axis=1)].ravel()] = True
     files["left"]["flat"] = write_patch(root / "lh.full.flat.patch.3d", s["patch"], s["flat"][s["patch"]],
                                         border[s["patch"]])
+    s["sulc"] = (RADIUS - np.linalg.norm(s["pial"] - [CENTRE_X["left"], 0, 0], axis=1)).astype(np.float32)
+    nib.freesurfer.write_morph_data(root / "lh.sulc", s["sulc"])
+    files["left"]["sulc"] = root / "lh.sulc"
     s = surfaces["right"]
     for kind in ("pial", "inflated"):
         files["right"][kind] = write_gifti_surface(root / f"sub-01_hemi-R_{kind}.surf.gii", s[kind], s["faces"])

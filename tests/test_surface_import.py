@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 import encoding.surface_import
+from encoding.errors import InputError
 from encoding.native_mesh import load_native_mesh
 from encoding.study import load_study
 from encoding.surface import HEMI_GAP
@@ -220,6 +221,8 @@ def test_native_mesh_import_round_trip_is_exact_and_the_study_holds_its_mesh(nat
         np.testing.assert_allclose(y[hemi == side], at[:, 1], atol=1e-5)
         assert np.ptp(x[hemi == side] - at[:, 0]) < 1e-4
         np.testing.assert_array_equal(mesh.hemispheres[side].inflated, h["surfaces"][side]["inflated"])
+    np.testing.assert_array_equal(mesh.hemispheres["left"].sulc, h["surfaces"]["left"]["sulc"])  # given
+    assert sorted(meta["mesh_files"]["right"]) == ["flat", "inflated", "pial"]  # none given: the proxy
     assert x[hemi == "left"].max() < -HEMI_GAP / 2 + 1e-6 < HEMI_GAP / 2 - 1e-6 < x[hemi == "right"].min()
 
 
@@ -310,9 +313,26 @@ def test_a_native_mesh_without_a_flat_surface_places_vertices_on_the_inflated_si
     assert main(native_argv(h, h["root"] / "S", **{"--mesh-files": [str(p) for p in mesh]})) == 0
     study = load_study(h["root"] / "S")
     assert not load_native_mesh(study).has_flat
-    assert sorted(study.metadata["mesh_files"]["left"]) == ["inflated", "pial"]
+    assert sorted(study.metadata["mesh_files"]["left"]) == ["inflated", "pial", "sulc"]
     hemi = np.asarray(study.voxels["hemi"]).astype(str)
     vertex = np.asarray(study.voxels["vertex"]).astype(int)
     y = np.asarray(study.voxels["y"], float)
     for side in ("left", "right"):  # seen from the side: y is the inflated surface's z
         np.testing.assert_allclose(y[hemi == side], h["surfaces"][side]["inflated"][vertex[hemi == side], 2], atol=1e-5)
+
+
+@pytest.mark.parametrize("name, hemi, kind", [
+    ("lh.pial", "left", "pial"), ("rh.graymid", "right", "midthickness"), ("lh.sulc", "left", "sulc"),
+    ("100307.L.midthickness.32k_fs_LR.surf.gii", "left", "midthickness"),
+    ("100307.R.very_inflated.32k_fs_LR.surf.gii", "right", "inflated"),
+    ("sub-01_hemi-R_white.surf.gii", "right", "white"), ("lh.full.flat.patch.3d", "left", "flat"),
+])
+def test_a_mesh_files_hemisphere_and_kind_come_from_its_name(tmp_path, name, hemi, kind):
+    from encoding.native_mesh import mesh_file
+
+    (tmp_path / name).write_bytes(b"")
+    file = mesh_file(tmp_path / name)
+    assert (file.hemi, file.kind, file.patch) == (hemi, kind, name.endswith("patch.3d"))
+    (tmp_path / "lh.pial_to_white").write_bytes(b"")
+    with pytest.raises(InputError, match="names pial and white"):
+        mesh_file(tmp_path / "lh.pial_to_white")
