@@ -4,7 +4,8 @@ A *surface study* is the study directory of :mod:`encoding.study` with
 
 * ``study.json``: ``"mesh"`` names the mesh, one of :data:`MESHES` (FreeSurfer's
   ``fsaverage5``, ``fsaverage6``, ``fsaverage``) or ``"native"`` with
-  ``"n_vertices": {"left": n, "right": n}`` (the user's own mesh);
+  ``"n_vertices": {"left": n, "right": n}`` (the user's own mesh; imported with its files, it lives in the
+  study's ``mesh/``, listed in ``"mesh_files"``: :mod:`encoding.native_mesh`);
 * ``voxels.tsv``: ``hemi`` (``left``/``right``) and ``vertex`` (0-based index
   into that hemisphere's mesh) where a volume study has ``i, j, k``; ``x, y``
   are the vertex's place on the mesh's *flat* patch (:func:`flat_xy`), so every
@@ -12,7 +13,8 @@ A *surface study* is the study directory of :mod:`encoding.study` with
 * no ``mask.nii.gz``: per-vertex maps are GIFTI files (:mod:`encoding.gifti`).
 
 Flat positions: nilearn's fsaverage5 ``flat`` mesh (the pycortex-style cut and
-flattened hemisphere, z = 0 on the patch) in mm, the left hemisphere shifted
+flattened hemisphere, z = 0 on the patch) in mm (a native mesh: its own flat
+surface, or its inflated one seen from the side), the left hemisphere shifted
 left and the right one right so that the two occipital poles face each other
 across a :data:`HEMI_GAP` mm gap in the middle (pycortex's layout). Vertices
 cut out of the patch (the medial wall) take the flat position of their nearest
