@@ -80,14 +80,15 @@ class NativeMesh:
 
 
 def mesh_file(path: str | Path) -> MeshFile:
-    """A mesh file's hemisphere and kind from its name; InputError when the name does not say, or the file is missing."""
+    """A mesh file's hemisphere and kind from its name; InputError where the name does not say or the file is missing."""
     path = Path(path)
     hemi = hemisphere_of(path)
     words = {ALIASES.get(w, w) for w in re.split(r"[._-]", path.name.lower())}
     kinds = [k for k in KINDS if k in words]
     if len(kinds) != 1:
-        raise InputError(f"cannot tell which surface this is from its name ({'names ' + ' and '.join(kinds) if kinds else 'no kind'}): "
-                         f"name it with one of {', '.join(KINDS)}, e.g. lh.pial, lh.inflated, *.L.flat.surf.gii", path)
+        said = f"names {' and '.join(kinds)}" if kinds else "no kind"
+        raise InputError(f"cannot tell which surface this is from its name ({said}): name it with one of "
+                         f"{', '.join(KINDS)}, e.g. lh.pial, lh.inflated, *.L.flat.surf.gii", path)
     if not path.is_file():
         raise InputError("file is missing", path)
     patch = "patch" in words and not path.name.lower().endswith(".gii")
