@@ -4,7 +4,8 @@ A *surface study* is the study directory of :mod:`encoding.study` with
 
 * ``study.json``: ``"mesh"`` names the mesh, one of :data:`MESHES` (FreeSurfer's
   ``fsaverage5``, ``fsaverage6``, ``fsaverage``) or ``"native"`` with
-  ``"n_vertices": {"left": n, "right": n}`` (the user's own mesh);
+  ``"n_vertices": {"left": n, "right": n}`` (the user's own mesh; imported with its files, it lives in the
+  study's ``mesh/``, listed in ``"mesh_files"``: :mod:`encoding.native_mesh`);
 * ``voxels.tsv``: ``hemi`` (``left``/``right``) and ``vertex`` (0-based index
   into that hemisphere's mesh) where a volume study has ``i, j, k``; ``x, y``
   are the vertex's place on the mesh's *flat* patch (:func:`flat_xy`), so every
@@ -12,7 +13,8 @@ A *surface study* is the study directory of :mod:`encoding.study` with
 * no ``mask.nii.gz``: per-vertex maps are GIFTI files (:mod:`encoding.gifti`).
 
 Flat positions: nilearn's fsaverage5 ``flat`` mesh (the pycortex-style cut and
-flattened hemisphere, z = 0 on the patch) in mm, the left hemisphere shifted
+flattened hemisphere, z = 0 on the patch) in mm (a native mesh: its own flat
+surface, or its inflated one seen from the side), the left hemisphere shifted
 left and the right one right so that the two occipital poles face each other
 across a :data:`HEMI_GAP` mm gap in the middle (pycortex's layout). Vertices
 cut out of the patch (the medial wall) take the flat position of their nearest
@@ -23,6 +25,7 @@ ships fsaverage5 (nothing downloaded); it is imported inside the functions.
 """
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -37,6 +40,20 @@ MESHES = {"fsaverage5": 10242, "fsaverage6": 40962, "fsaverage": 163842}
 NATIVE = "native"
 HEMI_GAP = 20.0  # mm between the two hemispheres' flat patches
 INSTALL_HINT = 'pip install "pixels2voxels[brain]"'
+
+
+_LEFT = re.compile(r"(^lh\.)|(\.L\.)|(hemi-L)")
+_RIGHT = re.compile(r"(^rh\.)|(\.R\.)|(hemi-R)")
+
+
+def hemisphere_of(path: Path) -> str:
+    """``left`` or ``right`` from a file's name; InputError when the name does not say."""
+    name = Path(path).name
+    left, right = bool(_LEFT.search(name)), bool(_RIGHT.search(name))
+    if left == right:
+        raise InputError("cannot tell the hemisphere from the file name: name it lh.* / rh.* (FreeSurfer) or "
+                         "*.L.* / *.R.* / *hemi-L* / *hemi-R* (GIFTI, BIDS)", path)
+    return "left" if left else "right"
 
 
 def study_mesh(meta: dict) -> str | None:
@@ -89,7 +106,7 @@ def check_surface_voxels(voxels: dict, meta: dict, vox_file: Path, meta_file: Pa
 
 @dataclass(frozen=True)
 class Hemisphere:
-    """One hemisphere's meshes: midthickness (mm), inflated, flat patch, sulcal depth."""
+    """One hemisphere's meshes: midthickness (mm), flat patch, sulcal depth; inflated where drawn from it."""
 
     midthickness: np.ndarray  # (n, 3) mean of pial and white, MNI mm
     pial: np.ndarray
@@ -98,6 +115,7 @@ class Hemisphere:
     flat: np.ndarray  # (n, 2) flat patch positions, mm, before the side-by-side shift
     flat_faces: np.ndarray  # (g, 3) faces of the flat patch (the medial wall is cut out)
     sulc: np.ndarray  # (n,) sulcal depth (positive in sulci)
+    inflated: np.ndarray | None = None  # (n, 3) on a native mesh (the templates' inflated views are nilearn's)
 
     @property
     def on_patch(self) -> np.ndarray:
