@@ -98,3 +98,59 @@ def test_shared_variance_of_independent_spaces_is_the_finite_sample_bound():
     ridge = shared(alpha_per_voxel=True, scoring="r2")
     se = ridge.std(ddof=1) / np.sqrt(ridge.size)
     assert expected.mean() - 3 * se <= ridge.mean() <= 3 * se
+
+
+def _product_shares(m, Y_train, Y_test):
+    """gabor's share of the unique variance per voxel, and the joint R^2: BandedRidgeCV (R^2, calibrated) + product."""
+    A, B = m.spaces["gabor"], m.spaces["conv1"]
+    model = BandedRidgeCV(n_iter=10, cv=5).fit({"gabor": A[:N_TRAIN], "conv1": B[:N_TRAIN]}, Y_train)
+    prod = product_partition(model.spaces_, Y_test, model.predict({"gabor": A[N_TRAIN:], "conv1": B[N_TRAIN:]},
+                                                                   split=True))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return prod.unique[0] / prod.unique.sum(0), prod.joint
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_partition_recovers_the_shares_at_fmri_like_snr(seed):
+    """The mixture study at the ``small`` preset's SNR (0.15-1.2 per ROI, 2 training and 12 test repeats), on the
+    voxels whose joint R^2 > 0.05. Tolerance, per voxel a share's sampling sd from both sides:
+
+    * the test set (:func:`share_sd_of_the_test_set`): the sample correlation of the two true parts over n test images
+      and the test noise of the repeat mean;
+    * the training set: the two training presentations fitted alone are two independent noise draws, each with
+      twice the noise variance of their mean; with the error variance proportional to the noise variance, the
+      mean's share has sd ``sqrt(pi/2) |s_1 - s_2| / 2`` in expectation (shares clipped to [0, 1]).
+
+    A voxel's error is then ~ N(bias, sd_v^2): the mean |error - bias| is at most ``sqrt(2/pi) mean(sd_v)`` plus 3
+    of its standard errors. The bias itself (measured at seeds 1-5: +0.025 to +0.052, toward gabor, the space
+    with fewer features) is reported in docs/joint_model.md, not excused here. And the shares beat knowing
+    nothing: mean |error| below the constant guess 0.5's by 3 standard errors. (Measured at seeds 1-5: centred
+    mean |error| 0.097 / 0.123 / 0.096 / 0.100 / 0.098 against 0.125 / 0.125 / 0.118 / 0.116 / 0.138; the test
+    side alone would allow ~0.05.)"""
+    m = _mixture_study(seed, fmri_like=True)
+    study = m.study
+    w = np.asarray(study.truth["mixture_share"], dtype=np.float64)
+    R_train, R_test = study.responses_train, study.responses_test
+    share, joint = _product_shares(m, R_train.mean(0), R_test.mean(0))
+    halves = [np.clip(np.nan_to_num(_product_shares(m, R_train[i], R_test.mean(0))[0], nan=0.5), 0, 1)
+              for i in range(2)]
+    keep = joint > 0.05
+    assert keep.sum() >= 0.75 * keep.size
+    sd = np.sqrt(share_sd_of_the_test_set(study, w) ** 2 + (np.sqrt(np.pi / 2) * np.abs(halves[0] - halves[1]) / 2) ** 2)[keep]
+    err = (share - w)[keep]
+    centred = np.abs(err - err.mean())
+    assert centred.mean() <= np.sqrt(2 / np.pi) * sd.mean() + 3 * np.sqrt((1 - 2 / np.pi) * (sd**2).mean() / sd.size)
+    guess = np.abs(0.5 - w[keep])
+    assert np.abs(err).mean() <= guess.mean() - 3 * guess.std(ddof=1) / np.sqrt(guess.size)
+
+
+def share_sd_of_the_test_set(study, w) -> np.ndarray:
+    """Per voxel, the test set's sampling sd of a share ``w``: ``sd^2 = (1 - 2w)^2 w(1 - w) / n + 4 w(1 - w)
+    sigma^2 / (n var_s)`` (the sample correlation of the two true parts over the n test images, sd 1/sqrt(n), moves
+    the share by (1 - 2w) sqrt(w(1 - w)) corr; the test noise sigma^2 of the repeat mean against the signal variance
+    var_s, both estimated from the test repeats)."""
+    R = study.responses_test
+    n = R.shape[1]
+    noise = R.var(0, ddof=1).mean(0) / R.shape[0]
+    var_s = np.clip(R.mean(0).var(0) - noise, 1e-12, None)
+    return np.sqrt((1 - 2 * w) ** 2 * w * (1 - w) / n + 4 * w * (1 - w) * noise / (n * var_s))
