@@ -156,6 +156,8 @@ def compare(scoring, train, test, Y_train, Y_test, candidates, grid, sizes, V, n
     checks += [
         Check("same weights, decisive voxels", float((best_ours == best_him)[decisive].mean()), 1.0, fmt=".4f"),
         Check(f"mean test {scoring} ours - himalaya", float(r_ours.mean() - r_him.mean()), -1e-4, fmt=".2e"),
+        Check(f"|mean test {scoring} diff| on decisive voxels", float(abs(r_ours[decisive].mean() - r_him[decisive].mean())),
+              1e-4, False, ".2e"),
         Check("time ratio himalaya/ours", him.seconds / ours.seconds, 2.0, fmt=".2f"),
         Check("peak MiB ours/himalaya", ours.peak_bytes / max(him.peak_bytes, 1), 1.0, False, ".2f"),
     ]
@@ -164,7 +166,7 @@ def compare(scoring, train, test, Y_train, Y_test, candidates, grid, sizes, V, n
                f"{(best_ours == best_him).mean():.4f} ({decisive.sum()} decisive of {V}); mean test {scoring} ours "
                f"{r_ours.mean():.4f} himalaya {r_him.mean():.4f}, max |diff| {np.abs(r_ours - r_him).max():.2e}; "
                f"max |CV {scoring} diff| {cv_diff:.2e}; ours calibrated (the default) mean test {scoring} "
-               f"{test_score(Y_test, p_calibrated).mean():.4f}")
+               f"{np.nan_to_num(test_score(Y_test, p_calibrated), nan=0.0).mean():.4f} (r 0 where a prediction is constant)")
     print(summary_line(f"banded scoring={scoring} p={'/'.join(map(str, sizes))} V={V} n_iter={n_iter} vs himalaya",
                        checks, details))
 
