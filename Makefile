@@ -1,4 +1,6 @@
 VENV ?= .venv
+# pytest workers (pytest-xdist): 2 halves the suite's wall time on CI's 2 cores
+JOBS ?= 2
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
@@ -14,7 +16,7 @@ demo: $(STAMP)
 	$(VENV)/bin/p2v demo --out demo_out
 
 test: $(STAMP)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n $(JOBS)
 
 # ridge, distributed, extraction, Gabor, egomotion and determinism with torch's default
 # (non-vectorised) kernels, oneDNN capped at AVX2 and OpenBLAS's Haswell kernels
@@ -24,7 +26,7 @@ SENSITIVE := tests/test_ridge.py tests/test_ridge_new_data.py tests/test_distrib
 	tests/test_egomotion_notation.py tests/test_egomotion_mnist.py tests/test_interruption.py tests/test_hardware.py
 
 test-old-kernels: $(STAMP)
-	$(OLD_KERNELS) $(PY) -m pytest -q $(SENSITIVE)
+	$(OLD_KERNELS) $(PY) -m pytest -q -n $(JOBS) $(SENSITIVE)
 
 bench: $(STAMP)
 	$(PY) -m pip install -q -e '.[bench]'
