@@ -30,6 +30,9 @@ SOURCES = [
     ("seed/tuned", 563 * 125, DOCS / "egomotion_seed_quick_mnist" / "finetune_tuned.csv"),
     ("seed/seed", 1689 * 125, DOCS / "egomotion_paper_mnist" / "finetune_211k_seed.csv"),
     ("seed/tuned", 1689 * 125, DOCS / "egomotion_paper_mnist" / "finetune_211k_tuned.csv"),
+    # the 5M run's snapshot at 4,000 of its 40,000 iterations (its learning rate not yet halved)
+    ("seed/seed", 4000 * 125, DOCS / "egomotion_paper_mnist" / "finetune_500k_seed.csv"),
+    ("seed/tuned", 4000 * 125, DOCS / "egomotion_paper_mnist" / "finetune_500k_tuned.csv"),
     ("tuned/tuned", 1100 * 64, DOCS / "egomotion_quick_mnist" / "finetune.csv"),
     ("tuned/tuned", 11000 * 64, DOCS / "egomotion_mnist_11000" / "finetune.csv"),
 ]
