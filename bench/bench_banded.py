@@ -45,6 +45,7 @@ from sklearn.model_selection import KFold
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench.common import Check, cpu_model, matmul_rate, measure, mib, summary_line  # noqa: E402
 from encoding.ridge import BandedRidgeCV, dirichlet_candidates  # noqa: E402
+from encoding.ridge.banded import calibration_factor  # noqa: E402
 from encoding.ridge import default_alphas, kfold_splits  # noqa: E402
 from encoding.stats import pearson_r  # noqa: E402
 
@@ -81,7 +82,7 @@ def run_ours(train, test, Y_train, candidates, grid, scoring="r"):
     model = BandedRidgeCV(n_iter=candidates, alphas=grid, cv=N_FOLDS, progress=False, scoring=scoring,
                           calibrate=False).fit(train, Y_train)
     pred = model.predict(test)
-    calibrated = model.intercept_ + (pred - model.intercept_) * np.clip(model.cv_slopes_, 0, 1)
+    calibrated = model.intercept_ + (pred - model.intercept_) * calibration_factor(model.cv_slopes_)
     return pred, model.cv_scores_all_, model.best_candidate_, calibrated
 
 

@@ -303,10 +303,9 @@ def write_cortex_figures(cortex: CortexData, mesh: dict[str, Hemisphere], out: s
     prefix = f"{name}: " if name else ""
     on = "the native mesh" if cortex.mesh == NATIVE else cortex.mesh
     files = []
-    for stem, draw, label in (("flat_accuracy", plot_cortex_accuracy, "prediction accuracy (test r)"),
-                              ("flat_best_layer", plot_cortex_layer, "best space per vertex")):
-        if not flat:
-            break
+    flatmaps = (("flat_accuracy", plot_cortex_accuracy, "prediction accuracy (test r)"),
+                ("flat_best_layer", plot_cortex_layer, "best space per vertex"))
+    for stem, draw, label in flatmaps if flat else ():
         fig = draw(cortex, mesh, title=f"{prefix}{label} on {on} (left | right hemisphere)")
         for ext in ("png", "svg"):
             fig.savefig(out / f"{stem}.{ext}", dpi=150)

@@ -146,7 +146,7 @@ def joint_summary(roi: np.ndarray, joint_r2: np.ndarray, single_r2: Mapping[str,
     voxels.tsv's columns, R^2 as fractions); ``counted``: the voxels to count (the stationary ones). A
     voxel without a finite value in every column is left out.
     """
-    from .stats import bootstrap_means
+    from .stats import bootstrap_indices, bootstrap_means
 
     spaces = list(single_r2)
     values = 100.0 * np.column_stack([joint_r2] + [single_r2[s] for s in spaces]).astype(np.float64)
@@ -165,7 +165,7 @@ def joint_summary(roi: np.ndarray, joint_r2: np.ndarray, single_r2: Mapping[str,
         slopes = slope[inside & np.isfinite(slope)]
         if len(slopes):
             median[r] = float(np.median(slopes))
-            index = np.random.default_rng(seed).integers(0, len(slopes), size=(n_bootstrap, len(slopes)))
+            index = bootstrap_indices(len(slopes), n_bootstrap, seed)
             median_sd[r] = float(np.median(slopes[index], axis=1).std(ddof=1)) if n_bootstrap > 1 else np.nan
     return JointSummary(label, list(rois), n, mean[0], sd[0], spaces, mean[1:], sd[1:], median, median_sd,
                         int(n_bootstrap), int(seed))

@@ -270,6 +270,13 @@ def _summary(values: np.ndarray, draws: np.ndarray) -> dict:
     return fields
 
 
+def bootstrap_indices(n: int, n_bootstrap: int = 1000, seed: int = 0) -> np.ndarray:
+    """The voxels of each bootstrap resample, (n_bootstrap, n): the one documented generator call (see
+    :func:`bootstrap_mean`), so that every statistic bootstrapped on the same n voxels and seed uses the same
+    resamples."""
+    return np.random.default_rng(seed).integers(0, n, size=(n_bootstrap, n))
+
+
 def bootstrap_means(values, n_bootstrap: int = 1000, seed: int = 0) -> BootstrapResult:
     """Bootstrap the mean over voxels of several statistics with shared resamples.
 
@@ -301,8 +308,7 @@ def bootstrap_means(values, n_bootstrap: int = 1000, seed: int = 0) -> Bootstrap
     if n == 0:
         draws = np.full((n_bootstrap, n_stats), np.nan)
         return BootstrapResult(draws=draws, **_summary(values, draws))
-    # The one documented generator call (see bootstrap_mean).
-    index = np.random.default_rng(seed).integers(0, n, size=(n_bootstrap, n))
+    index = bootstrap_indices(n, n_bootstrap, seed)
     draws = np.empty((n_bootstrap, n_stats))
     for k in range(n_stats):
         # One contiguous column at a time: its mean over axis 1 sums in the

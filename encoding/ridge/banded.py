@@ -228,6 +228,12 @@ def held_out_slopes(fold_sums: np.ndarray) -> np.ndarray:
     return np.divide(cross, pp, out=np.zeros_like(pp), where=pp > 0)
 
 
+def calibration_factor(slopes: np.ndarray) -> np.ndarray:
+    """The factor each voxel's predictions are multiplied by: its held-out slope clipped to [0, 1] (module
+    docstring)."""
+    return np.clip(slopes, 0.0, 1.0)
+
+
 def refit_banded(kernels: SpaceKernels, Y, candidates, search: RandomSearch, alphas, *, y_mean, voxel_batch=4096,
                  device="cpu", dtype=torch.float32, progress=None) -> np.ndarray:
     """Dual coefficients (n, V) on all training rows, each voxel at its chosen weights and alpha.
@@ -415,7 +421,7 @@ class BandedRidgeCV(MultiOutputMixin, RegressorMixin, BaseEstimator):
         self.best_candidate_ = search.best
         self.cv_fold_sums_ = search.fold_sums
         self.cv_slopes_ = held_out_slopes(search.fold_sums)
-        self.calibration_ = np.clip(self.cv_slopes_, 0.0, 1.0) if self.calibrate else np.ones(Y.shape[1])
+        self.calibration_ = calibration_factor(self.cv_slopes_) if self.calibrate else np.ones(Y.shape[1])
         # penalty 1 on the exp(deltas)-weighted kernels, then the calibration
         self.dual_coef_ = (coef * (best_alphas * self.calibration_)[None, :]).astype(coef.dtype)
         self.intercept_ = y_mean
