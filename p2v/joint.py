@@ -46,6 +46,7 @@ class JointFit:
     single_r2: np.ndarray  # (S, n_fitted) test R^2 of each space alone, alpha chosen by the same score
     settings: dict  # fit.json's "joint"
     seconds: float
+    prediction: np.ndarray  # (n_test, n_fitted) the joint model's (calibrated) prediction of the test responses
 
 
 def slope(y_true, y_pred) -> np.ndarray:
@@ -129,7 +130,7 @@ def fit_joint(inputs, Y_train: np.ndarray, Y_test: np.ndarray, *, n_iter: int, p
         "n_negative": parts.n_negative,
     }
     return JointFit(spaces, pearson_r(prediction, Y_test), parts, slopes, np.stack(single), settings,
-                    time.perf_counter() - start)
+                    time.perf_counter() - start, prediction)
 
 
 def alpha_summary(alpha):

@@ -18,7 +18,7 @@ from tqdm.auto import tqdm
 from encoding.errors import InputError
 from encoding.study import Categories, save_study
 from features.stimuli import study_stimuli
-from synthetic_fmri.generator import PRESETS, Design, SourceSpace, simulate_study
+from synthetic_fmri.generator import PRESETS, Design, Replicated, SourceSpace, simulate_replicated
 
 
 def network_sources(images: np.ndarray, workdir: Path, weights: str = "random", seed: int = 0,
@@ -60,8 +60,6 @@ def simulate_design(design: Design, seed: int = 0, out: str | Path = "study", we
                     device: str = "cpu", force: bool = False, name: str | None = None,
                     preset: str | None = None, space: str = "sheet") -> Path:
     """Simulate a study of any :class:`Design` on the embedded stimuli and write it to ``out``."""
-    from features.gabor import GaborPyramid
-
     out = Path(out)
     if out.exists() and not force:
         raise InputError("already exists; pass --force to overwrite", out)
@@ -73,25 +71,10 @@ def simulate_design(design: Design, seed: int = 0, out: str | Path = "study", we
 
         layout = fsaverage_layout(design.voxels_per_roi, tuple(design.rois), mesh=space)
     name = name or f"synthetic-seed{seed}"
-    train, test = study_stimuli(design.n_train, design.n_test, size=design.image_size, seed=seed)
-    images = np.concatenate([train.images, test.images])
     with tempfile.TemporaryDirectory(prefix="p2v-sim-", dir=out.parent if out.parent.exists() else None) as work:
-        sources, weights_info = network_sources(images, Path(work), weights=weights, seed=seed, device=device)
-        gabor = GaborPyramid.from_preset("small", image_size=design.image_size, device=device)
-        gabor_features = np.concatenate(
-            [gabor(images[i : i + 64]).cpu().numpy() for i in range(0, len(images), 64)]
-        )
-        sources["gabor"] = SourceSpace(gabor_features, (gabor_features.shape[1],))
-        categories = Categories(names=list(train.names), train=train.labels, test=test.labels)
-        study = simulate_study(
-            sources, train.images, test.images, design, seed=seed, categories=categories,
-            layers=[k for k in sources if k != "gabor"], name=name, layout=layout,
-        )
-        study.metadata.update({
-            "preset": preset,
-            "voxel_sources": {"network": "alexnet", "weights": weights_info, "gabor": gabor.config()},
-        })
-        if weights_info.get("kind") == "random":
+        study = design_study(design, seed, Path(work), weights=weights, device=device, name=name, layout=layout,
+                             preset=preset).study
+        if study.metadata["voxel_sources"]["weights"].get("kind") == "random":
             print(f"note: voxels are driven by AlexNet with seeded random weights (seed {seed}), not ImageNet weights")
         save_study(study, out, force=force)
     kinds, counts = np.unique(study.truth["kind"], return_counts=True)
@@ -99,3 +82,30 @@ def simulate_design(design: Design, seed: int = 0, out: str | Path = "study", we
           f"{design.repeats_test} presentations, {study.n_voxels} voxels "
           f"({', '.join(f'{c} {k}' for k, c in zip(kinds, counts))})")
     return out
+
+
+def design_study(design: Design, seed: int, workdir: Path, weights: str = "random", device: str = "cpu",
+                 name: str | None = None, layout=None, preset: str | None = None,
+                 test_replicate: bool = False) -> Replicated:
+    """The study :func:`simulate_design` writes, in memory, with the generator's ground truth beside it
+    (:class:`~synthetic_fmri.generator.Replicated`: each test image's expected response, and with
+    ``test_replicate`` a second test session). The network's activations are memory maps under ``workdir``."""
+    from features.gabor import GaborPyramid
+
+    train, test = study_stimuli(design.n_train, design.n_test, size=design.image_size, seed=seed)
+    images = np.concatenate([train.images, test.images])
+    sources, weights_info = network_sources(images, workdir, weights=weights, seed=seed, device=device)
+    gabor = GaborPyramid.from_preset("small", image_size=design.image_size, device=device)
+    gabor_features = np.concatenate([gabor(images[i : i + 64]).cpu().numpy() for i in range(0, len(images), 64)])
+    sources["gabor"] = SourceSpace(gabor_features, (gabor_features.shape[1],))
+    categories = Categories(names=list(train.names), train=train.labels, test=test.labels)
+    replicated = simulate_replicated(
+        sources, train.images, test.images, design, seed=seed, categories=categories,
+        layers=[k for k in sources if k != "gabor"], name=name or f"synthetic-seed{seed}", layout=layout,
+        test_replicate=test_replicate,
+    )
+    replicated.study.metadata.update({
+        "preset": preset,
+        "voxel_sources": {"network": "alexnet", "weights": weights_info, "gabor": gabor.config()},
+    })
+    return replicated

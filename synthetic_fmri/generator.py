@@ -268,7 +268,10 @@ class Replicated:
     selection bias (``bench/selection_bias.py``)."""
 
     study: Study
-    responses_test_replicate: np.ndarray  # float32 (repeats_test, N_test, V)
+    responses_test_replicate: np.ndarray | None  # float32 (repeats_test, N_test, V); None without test_replicate
+    # (N_test, V) float64: each test image's expected response, E[presentation | image] (``snr * signal``; a
+    # non-stationary voxel's tuning moves between presentations, so its expectation is its mean over the images)
+    expected_test: np.ndarray | None = None
 
 
 def simulate_study(
@@ -384,6 +387,10 @@ def simulate_replicated(
         replicate = presentations(signal[n_train:], kind, snr, design.repeats_test,
                                   np.random.default_rng([seed, _REPLICATE_STREAM]))
 
+    expected_test = signal[n_train:] * snr
+    nonstat = kind == "nonstationary"
+    expected_test[:, nonstat] = expected_test[:, nonstat].mean(0)
+
     voxels = {
         "voxel": np.arange(n_vox),
         "roi": layout.roi,
@@ -436,4 +443,4 @@ def simulate_replicated(
             "layers": layers,
         },
     )
-    return Replicated(study, replicate)
+    return Replicated(study, replicate, expected_test)

@@ -113,19 +113,30 @@ def test_feature_share_and_snr_by_roi():
     assert abs(r2[roi == "V1"].mean() - 0.25) < 0.08, r2[roi == "V1"].mean()
 
 
+def two_roi_design(n_train, n_test, repeats_test, **kwargs) -> Design:
+    """V1 and V2 at single-trial SNR 0.5-2, two training presentations, no baselines."""
+    return Design(n_train=n_train, n_test=n_test, repeats_train=2, repeats_test=repeats_test, rois=("V1", "V2"),
+                  snr_range=(0.5, 2.0), gabor_share={}, category_share={}, **kwargs)
+
+
+def fc6_replicated(design: Design, n_features: int, features_seed: int, seed: int, test_replicate: bool = True):
+    """The study of ``design`` driven by one Gaussian space "fc6" on blank images, its features and images."""
+    from synthetic_fmri.generator import simulate_replicated
+
+    n = design.n_train + design.n_test
+    features = {"fc6": np.random.default_rng(features_seed).standard_normal((n, n_features))}
+    blank = np.zeros((n, 1, 1, 3), dtype=np.uint8)
+    rep = simulate_replicated(features, blank[:design.n_train], blank[design.n_train:], design, seed=seed,
+                              test_replicate=test_replicate)
+    return rep, features, blank
+
+
 def test_test_replicate_is_a_second_session_of_the_same_study():
     """Same images and noise-free responses, new noise: the study is unchanged by drawing it; per voxel, the two
     sessions' test means covary by snr² var(signal) = snr² (unit-variance signal) and their noise is independent."""
-    from synthetic_fmri.generator import simulate_replicated
-
-    rng = np.random.default_rng(4)
     n_train, n_test, repeats = 60, 400, 4
-    design = Design(n_train=n_train, n_test=n_test, repeats_train=2, repeats_test=repeats, voxels_per_roi=30,
-                    rois=("V1", "V2"), share_noise=0.3, share_nonstationary=0.0, snr_range=(0.5, 2.0),
-                    gabor_share={}, category_share={})
-    features = {"fc6": rng.standard_normal((n_train + n_test, 40))}
-    blank = np.zeros((n_train + n_test, 1, 1, 3), dtype=np.uint8)
-    rep = simulate_replicated(features, blank[:n_train], blank[n_train:], design, seed=2)
+    design = two_roi_design(n_train, n_test, repeats, voxels_per_roi=30, share_noise=0.3, share_nonstationary=0.0)
+    rep, features, blank = fc6_replicated(design, n_features=40, features_seed=4, seed=2)
     plain = simulate_study(features, blank[:n_train], blank[n_train:], design, seed=2)
     np.testing.assert_array_equal(rep.study.responses_train, plain.responses_train)
     np.testing.assert_array_equal(rep.study.responses_test, plain.responses_test)
@@ -139,6 +150,33 @@ def test_test_replicate_is_a_second_session_of_the_same_study():
     noise = np.asarray(rep.study.truth["kind"]) == "noise"
     # independent noise: the noise voxels' covariance is 0 within 5 se, se = (1/R) / sqrt(N), pooled over voxels
     assert abs(cov[noise].mean()) < 5 * (1 / repeats) / np.sqrt(n_test * noise.sum())
+
+
+def test_expected_test_is_each_images_noise_free_response():
+    """``expected_test`` is E[presentation | image]: the presentations minus it are the generator's unit-variance
+    noise (mean 0, variance 1, no slope on it); a non-stationary voxel's is constant over the images (its
+    tuning moves), the stationary ones' vary with snr² variance."""
+    n_train, n_test, repeats = 40, 300, 6
+    design = two_roi_design(n_train, n_test, repeats, voxels_per_roi=40, share_noise=0.2, share_nonstationary=0.3)
+    rep, _, _ = fc6_replicated(design, n_features=30, features_seed=5, seed=3, test_replicate=False)
+    kind = np.asarray(rep.study.truth["kind"])
+    snr = np.asarray(rep.study.truth["snr"], dtype=float)
+    expected = rep.expected_test
+    assert expected.shape == (n_test, rep.study.n_voxels)
+    stationary = kind != "nonstationary"
+    assert (~stationary).sum() > 5 and np.ptp(expected[:, ~stationary], axis=0).max() == 0
+    residual = rep.study.responses_test[:, :, stationary] - expected[:, stationary]
+    n = residual.size
+    assert abs(residual.mean()) < 5 / np.sqrt(n)
+    assert abs(residual.var() - 1) < 5 * np.sqrt(2 / n)
+    # no slope of the noise on the expectation (a missing snr factor would leave one of 1 - 1/snr)
+    e = expected[:, stationary] - expected[:, stationary].mean(0)
+    slope = (residual.mean(0) * e).sum() / (e * e).sum()
+    assert abs(slope) < 5 * np.sqrt(1 / repeats / (e * e).sum())
+    signal = kind[stationary] == "signal"
+    # a unit-variance signal's variance over n_test images has relative sd sqrt(2 / (n_test - 1))
+    assert np.allclose(expected[:, stationary][:, signal].var(0), snr[stationary][signal] ** 2,
+                       rtol=5 * np.sqrt(2 / (n_test - 1)))
 
 
 def test_dominant_source_and_its_share():
