@@ -24,12 +24,15 @@ def _column_chunks(p: int, chunk_size: int | None) -> list[slice]:
     return [slice(start, min(start + step, p)) for start in range(0, p, step)]
 
 
-def _to_torch(a: np.ndarray, device, dtype) -> torch.Tensor:
-    a = np.ascontiguousarray(a)
+def _view(a: np.ndarray) -> torch.Tensor:
+    """``torch.from_numpy(a)``, also of a read-only array: nothing here writes into tensors made from one."""
     with warnings.catch_warnings():
-        # read-only memory maps: nothing here writes into tensors made from them
         warnings.filterwarnings("ignore", "The given NumPy array is not writable", UserWarning)
-        return torch.from_numpy(a).to(device=device, dtype=dtype)
+        return torch.from_numpy(a)
+
+
+def _to_torch(a: np.ndarray, device, dtype) -> torch.Tensor:
+    return _view(np.ascontiguousarray(a)).to(device=device, dtype=dtype)
 
 
 def _columns(A, cols: slice, device, dtype) -> torch.Tensor:
@@ -41,7 +44,7 @@ def _columns(A, cols: slice, device, dtype) -> torch.Tensor:
     Memory maps are read through their own slicing, a block at a time.
     """
     try:
-        whole = torch.from_numpy(A) if isinstance(A, np.ndarray) and not isinstance(A, np.memmap) else None
+        whole = _view(A) if isinstance(A, np.ndarray) and not isinstance(A, np.memmap) else None
     except (TypeError, ValueError):  # byte order or dtype torch cannot view
         whole = None
     if whole is None or whole.dim() != 2:
