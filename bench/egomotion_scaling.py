@@ -33,6 +33,9 @@ SOURCES = [
     # the 5M run's snapshot at 4,000 of its 40,000 iterations (its learning rate not yet halved)
     ("seed/seed", 4000 * 125, DOCS / "egomotion_paper_mnist" / "finetune_500k_seed.csv"),
     ("seed/tuned", 4000 * 125, DOCS / "egomotion_paper_mnist" / "finetune_500k_tuned.csv"),
+    # ... and at 8,000 (its learning rate still 0.01: the first halving is at 10,000)
+    ("seed/seed", 8000 * 125, DOCS / "egomotion_paper_mnist" / "finetune_1m_seed.csv"),
+    ("seed/tuned", 8000 * 125, DOCS / "egomotion_paper_mnist" / "finetune_1m_tuned.csv"),
     ("tuned/tuned", 1100 * 64, DOCS / "egomotion_quick_mnist" / "finetune.csv"),
     ("tuned/tuned", 11000 * 64, DOCS / "egomotion_mnist_11000" / "finetune.csv"),
 ]
