@@ -35,6 +35,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from encoding.report import as_float, load_fit  # noqa: E402
 from encoding.stats import bootstrap_indices  # noqa: E402
 from encoding.study import load_study  # noqa: E402
 from p2v.joint import fit_joint, slope  # noqa: E402
@@ -82,8 +83,9 @@ def main(argv=None) -> int:
     print(f"regenerated the {preset} study at seed {args.seed}: test responses equal to the saved ones bit for bit "
           f"({time.perf_counter() - t0:.0f} s)")
 
-    # ``p2v fit --joint``'s steps and defaults (cv 5, 20 candidate weightings, the default alphas, scored by R²)
-    inputs = check_fit_inputs(args.demo / "study", [args.demo / s for s in STORES], Path(tempfile.gettempdir()) / "p2v-truth-unused", SPACES,
+    # ``p2v fit --joint``'s steps and defaults (cv 5, 20 candidate weightings, the default alphas, scored by R²);
+    # nothing is written: the out path, inside the removed temporary folder, only has to be absent
+    inputs = check_fit_inputs(args.demo / "study", [args.demo / s for s in STORES], Path(work) / "fit", SPACES,
                               5, None, None, False, joint=True)
     fitted = stationarity_filter(inputs.study, 1e-3, say=lambda *a: None).fitted
     joint = fit_joint(inputs, *mean_responses(inputs.study, fitted), n_iter=20, partition="product", alphas=None,
@@ -91,11 +93,7 @@ def main(argv=None) -> int:
                       say=lambda *a: None, scoring="r2")
     print(f"joint model over {', '.join(SPACES)}: {len(fitted)} fitted voxels, {joint.seconds:.0f} s")
     if args.check_fit is not None:
-        import csv
-
-        with open(args.check_fit / "voxels.tsv") as f:
-            rows = list(csv.DictReader(f, delimiter="\t"))
-        theirs = np.array([float(rows[v]["joint_slope"] or "nan") for v in fitted])  # empty: NaN
+        theirs = as_float(load_fit(args.check_fit).voxels["joint_slope"])[fitted]
         np.testing.assert_allclose(joint.slope, theirs, rtol=0, atol=1e-5 * np.nanmax(np.abs(theirs)))
         print(f"joint_slope equal to {args.check_fit}/voxels.tsv's (max |diff| "
               f"{np.nanmax(np.abs(joint.slope - theirs)):.1e})")
@@ -115,9 +113,9 @@ def main(argv=None) -> int:
     outside = (fresh < WINDOW[0]) | (fresh > WINDOW[1])
 
     lines = [
-        f"Joint model, `{preset}` seed {args.seed}, fitted with --seed {args.fit_seed} ({len(fitted)} fitted voxels; {args.draws} fresh test sessions "
-        f"of {design.n_test} images x {design.repeats_test}). Median slope of the test responses on the joint "
-        f"prediction; window [{WINDOW[0]}, {WINDOW[1]}].",
+        f"Joint model, `{preset}` seed {args.seed}, fitted with --seed {args.fit_seed} ({len(fitted)} fitted voxels; "
+        f"{args.draws} fresh test sessions of {design.n_test} images x {design.repeats_test}). Median slope of the "
+        f"test responses on the joint prediction; window [{WINDOW[0]}, {WINDOW[1]}].",
         "",
         "| ROI | voxels | measured | true (noise-free) | measured - true | fresh: mean | fresh: sd | fresh: outside |",
         "|---|---:|---:|---:|---:|---:|---:|---:|",

@@ -70,7 +70,6 @@ def simulate_design(design: Design, seed: int = 0, out: str | Path = "study", we
         from synthetic_fmri.surface_layout import fsaverage_layout
 
         layout = fsaverage_layout(design.voxels_per_roi, tuple(design.rois), mesh=space)
-    name = name or f"synthetic-seed{seed}"
     with tempfile.TemporaryDirectory(prefix="p2v-sim-", dir=out.parent if out.parent.exists() else None) as work:
         study = design_study(design, seed, Path(work), weights=weights, device=device, name=name, layout=layout,
                              preset=preset).study
