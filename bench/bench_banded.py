@@ -11,7 +11,7 @@ the squared loss (``scoring="r2"``, himalaya's default ``r2_score``). Ours
 runs with ``calibrate=False`` (himalaya's model has no calibration; the
 calibrated test score, our default, is printed beside). Ours
 scores R^2 of the prediction with its held-out mean removed (the test set's
-R^2 in ``encoding.partition``); himalaya's keeps the offset of the held-out
+R^2 in ``encoding.model.partition``); himalaya's keeps the offset of the held-out
 mean from the fold's training mean, so CV R^2 differ by that offset's share
 ``n_te (mean_te - mean_tr - mean(pred))^2 / y.y`` (printed, not checked).
 
@@ -26,7 +26,7 @@ Checks, per score: CV scores of every candidate (ours ``cv_scores_all_``,
 himalaya's ``cv_scores_``) within 1e-3 (r only, see above); the chosen
 candidate the same for every voxel whose best candidate beats the runner-up by
 more than 1e-3 (below that the choice is a coin toss; the share over all voxels
-is printed too); mean test score (r, or R^2 of ``encoding.partition.r2``) at
+is printed too); mean test score (r, or R^2 of ``encoding.model.partition.r2``) at
 least himalaya's (to 1e-4); time ratio >= 2x; peak memory (RSS growth).
 
     .venv-h/bin/python bench/bench_banded.py [--size full|small] [--n-iter 10]
@@ -141,7 +141,7 @@ def main(argv=None) -> int:
 
 
 def compare(scoring, train, test, Y_train, Y_test, candidates, grid, sizes, V, n_iter) -> None:
-    from encoding.partition import r2
+    from encoding.model.partition import r2
 
     test_score = (lambda y, p: pearson_r(y, p)) if scoring == "r" else r2
     ours = measure(run_ours, train, test, Y_train, candidates, grid, scoring)

@@ -100,7 +100,7 @@ def write_plan(root: Path, subjects: list[str], out: Path) -> Path:
 def _warm() -> int:
     import torch  # noqa: F401 - the first task of a fresh worker pays for this import
 
-    import p2v.distributed  # noqa: F401
+    import p2v.fit.distributed  # noqa: F401
     import encoding.ridge  # noqa: F401
 
     return os.getpid()
@@ -182,8 +182,8 @@ def main(argv=None) -> int:
     parser.add_argument("--keep", action="store_true", help="keep the temporary data")
     args = parser.parse_args(argv)
 
-    from p2v.pipeline import fit_study
-    from encoding.tsv import read_tsv
+    from p2v.fit.pipeline import fit_study
+    from encoding.base.tsv import read_tsv
 
     size = SIZES[args.size]
     root = Path(tempfile.mkdtemp(prefix="p2v-bench-dask-"))
@@ -224,7 +224,7 @@ def main(argv=None) -> int:
             tiny = SIZES["tiny"]
             study, store = make_subject(root / "tiny", "t", tiny["n_train"], tiny["n_test"], tiny["voxels"],
                                         tiny["spaces"], tiny["features"], seed=99)
-            from p2v import distributed as dd
+            from p2v.fit import distributed as dd
 
             # the unit count of the fit below: per space bases, sums, info, and 2 per 64-voxel batch
             start = time.perf_counter()

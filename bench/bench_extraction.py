@@ -196,7 +196,7 @@ def main() -> int:
         print(json.dumps(phase_plain(a.images, a.out, a.batch_size, a.threads)))
         return 0
 
-    from encoding.hardware import fast_path
+    from encoding.base.hardware import fast_path
 
     n = SIZES[a.size]
     a.work.mkdir(parents=True, exist_ok=True)

@@ -119,10 +119,10 @@ def run_ours(images: np.ndarray, name: str, dtype) -> np.ndarray:
 
 def project_ours(lum, name: str, dtype) -> np.ndarray:
     """Projection only: build the bank, luminance -> features."""
-    from features.gabor import _apply_nonlinearity
+    from features.gabor import apply_nonlinearity
 
     pyramid = our_pyramid(name, dtype)
-    return _apply_nonlinearity(pyramid.energies(lum), pyramid.params.nonlinearity).numpy()
+    return apply_nonlinearity(pyramid.energies(lum), pyramid.params.nonlinearity).numpy()
 
 
 def best_of(fn, *args):

@@ -4,7 +4,7 @@
 
 Prints the CPU, the page's size in MB (and what its embedded images and the nilearn viewers take), the
 best and the median build time (and the best CPU time, which a loaded machine inflates less) of
-``encoding.page.write_page`` in this process (imports warm: what
+``encoding.page.analysis_page.write_page`` in this process (imports warm: what
 ``p2v demo`` and ``p2v sweep`` pay), and the first build's time, which pays the imports (torch through
 ``p2v info``'s facts, matplotlib) as a fresh ``p2v page`` does. PASS when the page is under 5 MB.
 """
@@ -26,10 +26,10 @@ def main(argv: list[str]) -> int:
     parser.add_argument("demo", type=Path, help="a p2v demo output directory")
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args(argv)
-    from encoding.hardware import capabilities
+    from encoding.base.hardware import capabilities
 
     started = time.perf_counter()
-    from encoding.page import write_page
+    from encoding.page.analysis_page import write_page
 
     d = args.demo
     kwargs = dict(fits=[d / "fit_convnet", d / "fit_baseline"], labels=["ConvNet", "Baseline"], report=d / "report",

@@ -54,7 +54,7 @@ def child_raw(fit: Path, n: int) -> dict:
     """The collection through the rebuilt extractor, batch by batch, features dropped."""
     from features.store import open_store
 
-    from encoding.report import load_fit
+    from encoding.fit import load_fit
     from encoding.study import load_study
     from features.collections import open_collection
     from features.rebuild import rebuild_source

@@ -49,7 +49,8 @@ import scipy.stats
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from encoding import RidgeCV, p_snr_sources, reliability, stats  # noqa: E402
+from encoding import RidgeCV, stats
+from encoding.reliability import measures as reliability, p_snr_sources  # noqa: E402
 
 
 def share_line(name: str, p: np.ndarray, alpha: float) -> bool:

@@ -8,8 +8,8 @@ figures or tuning, which do not enter the table) at other seeds, changing nothin
 * every cell's ratio to the seed's (ours / Table 9.1's, bootstrap means),
 * how many of the 36 cells lie within a factor 1.5,
 * the shape: ConvNet minus Baseline % explained variance in bootstrap sds per ROI, the ROIs where the ConvNet is
-  ahead (> :data:`encoding.seed_comparison.AHEAD_SD` sds), and whether the shape is the seed's own read the same
-  way (ahead in V4 and LO, equal within :data:`encoding.seed_comparison.EQUAL_SD` elsewhere).
+  ahead (> :data:`encoding.report.seed_comparison.AHEAD_SD` sds), and whether the shape is the seed's own read the same
+  way (ahead in V4 and LO, equal within :data:`encoding.report.seed_comparison.EQUAL_SD` elsewhere).
 
 Each seed's ``report.json`` is kept under ``--out``/seed<k>/ (only the report: the study and features are
 deleted after each seed), so an interrupted run resumes where it stopped. Nothing here is tuned: a held-out
@@ -33,15 +33,15 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from encoding.published import SEED_ROIS, SEED_TABLE_9_1  # noqa: E402
-from encoding.seed_comparison import AHEAD_SD, cell_ratios, seed_shape, table_shape  # noqa: E402
+from encoding.report.published import SEED_ROIS, SEED_TABLE_9_1  # noqa: E402
+from encoding.report.seed_comparison import AHEAD_SD, cell_ratios, seed_shape, table_shape  # noqa: E402
 
 
 def run_seed(seed: int, out: Path, preset: str, p_snr_from: str) -> dict:
     """The demo's report at ``seed`` (``report.json``'s content), computed once and kept under ``out``."""
-    from encoding.report import write_report
+    from encoding.report.write import write_report
     from features.extract import extract_study
-    from p2v.pipeline import fit_study
+    from p2v.fit.pipeline import fit_study
     from p2v.simulate import simulate_preset
 
     done = out / f"seed{seed}" / "report.json"
@@ -81,7 +81,7 @@ def seed_lines(seed: int, report: dict, factor: float) -> tuple[list[str], int]:
 
 
 def main(argv=None) -> int:
-    from encoding.p_snr_sources import DEFAULT_P_SNR_FROM
+    from encoding.reliability.p_snr_sources import DEFAULT_P_SNR_FROM
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3, 4, 5])

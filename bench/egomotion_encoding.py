@@ -53,8 +53,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
 
 
 def run(a: argparse.Namespace):
-    from encoding.errors import InputError
-    from encoding.hardware import cpu_model, thread_settings
+    from encoding.base.errors import InputError
+    from encoding.base.hardware import cpu_model, thread_settings
     from p2v.simulate import simulate_preset
     from p2v.weight_sets import WeightSet, check_weight_sets, compare_weight_sets, imagenet_weight_set
 
@@ -90,7 +90,7 @@ def run(a: argparse.Namespace):
 
 
 def main(argv: list[str] | None = None) -> int:
-    from encoding.errors import InputError
+    from encoding.base.errors import InputError
 
     a = parse_args(argv)
     try:

@@ -27,12 +27,13 @@ from pathlib import Path
 
 import torch
 
-from encoding.hardware import cpu_model
+from encoding.base.hardware import cpu_model
 from features.egomotion.budgets import finetune_iterations, get_budget, get_protocol
-from features.egomotion.evaluate import Training, balanced_order, extract_features, finetune_frozen, train_scratch
-from features.egomotion.files import find_weights, load_state
-from features.egomotion.mnist import load_digit_data
+from features.egomotion.digits_evaluate import Training, balanced_order, extract_features, finetune_frozen, train_scratch
+from features.egomotion.state_dicts import load_state
+from features.egomotion.digits_data import load_digit_data
 from features.egomotion.networks import digit_bcnn
+from p2v.egomotion.files import find_weights
 
 
 def main() -> None:

@@ -31,9 +31,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from encoding import p_snr_sources  # noqa: E402
+from encoding.reliability import p_snr_sources  # noqa: E402
 from encoding.study import load_study  # noqa: E402
-from encoding.tsv import read_tsv  # noqa: E402
+from encoding.base.tsv import read_tsv  # noqa: E402
 from synthetic_fmri.generator import Design  # noqa: E402
 from p2v.simulate import simulate_design  # noqa: E402
 
@@ -87,7 +87,7 @@ def main(argv=None) -> int:
             print(f"  {'PASS' if passed else 'FAIL'}  {name} (all): {label}")
             ok.append(passed)
     if args.fit:
-        from p2v.pipeline import fit_study
+        from p2v.fit.pipeline import fit_study
         from features.extract import extract_study
 
         study_dir = args.out / "small-design"

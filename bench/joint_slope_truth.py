@@ -35,11 +35,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from encoding.report import as_float, load_fit  # noqa: E402
+from encoding.fit import as_float, load_fit  # noqa: E402
 from encoding.stats import bootstrap_indices  # noqa: E402
 from encoding.study import load_study  # noqa: E402
-from p2v.joint import fit_joint, slope  # noqa: E402
-from p2v.pipeline import check_fit_inputs, mean_responses, stationarity_filter  # noqa: E402
+from p2v.fit.joint import fit_joint, slope  # noqa: E402
+from p2v.fit.pipeline import check_fit_inputs, mean_responses, stationarity_filter  # noqa: E402
 from p2v.simulate import design_study  # noqa: E402
 from synthetic_fmri.generator import PRESETS  # noqa: E402
 

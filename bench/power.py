@@ -51,7 +51,7 @@ import scipy.stats
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from p2v.simulate import network_sources  # noqa: E402
-from encoding.p_snr_sources import DEFAULT_P_SNR_FROM, p_snr_from  # noqa: E402
+from encoding.reliability.p_snr_sources import DEFAULT_P_SNR_FROM, p_snr_from  # noqa: E402
 from encoding.ridge import RidgeCV  # noqa: E402
 from encoding.ridge.scores import select_alphas  # noqa: E402
 from encoding.study import Categories  # noqa: E402

@@ -37,7 +37,7 @@ import scipy.stats
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from encoding import RidgeCV, stats  # noqa: E402
-from encoding.p_snr_sources import P_SNR_SOURCES, p_snr_from  # noqa: E402
+from encoding.reliability.p_snr_sources import P_SNR_SOURCES, p_snr_from  # noqa: E402
 from synthetic_fmri.generator import Design, simulate_replicated  # noqa: E402
 from synthetic_fmri.layout import ROIS  # noqa: E402
 

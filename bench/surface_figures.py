@@ -22,8 +22,8 @@ import numpy as np
 
 from encoding.study import Study, load_study, save_study
 from encoding.surface import load_mesh
-from encoding.tsv import read_tsv, write_tsv
-from p2v.figures import write_figures
+from encoding.base.tsv import read_tsv, write_tsv
+from encoding.viz.fit_figures import write_figures
 
 FSL_2MM = np.array([[-2.0, 0, 0, 90], [0, 2.0, 0, -126], [0, 0, 2.0, -72], [0, 0, 0, 1]])
 
@@ -84,9 +84,9 @@ def main(demo: str, figures: str) -> None:
 
 def agreement(demo: Path, fit: Path) -> None:
     """How often the projected volume's best layer is the surface original's, at the vertices both draw fitted."""
-    from encoding.cortex import projected_cortex
-    from encoding.flatmap import flatmap_data
-    from encoding.report import load_fit
+    from encoding.viz.cortex_views import projected_cortex
+    from encoding.viz.flatmap_data import flatmap_data
+    from encoding.fit import load_fit
 
     surface = load_study(demo / "study")
     original = load_fit(demo / "fit_convnet")

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import special
 
-from .errors import InputError
+from encoding.base.errors import InputError
 
 _ALTERNATIVES = ("greater", "less", "two-sided")
 #: float64 bytes of one block of (N, v) columns.

@@ -1,6 +1,6 @@
 """The study directory: stimuli, every presentation's responses, voxel table.
 
-Layout (contract, see README "Study directory")::
+Layout (contract, docs/formats.md "Study directory")::
 
     study.json               {"name", "format_version": 1, "subject", "rois": [...], ...}
     stimuli_train.npy        uint8 (N_train, H, W, 3) RGB
@@ -11,7 +11,7 @@ Layout (contract, see README "Study directory")::
     categories.tsv           optional: split, index, one 0/1 column per category
     truth.tsv                synthetic only: voxel, kind, space, snr, stationary
     mask.nii.gz              optional 3-D mask; voxel v sits at (i, j, k)
-    mesh/                    a native-mesh surface study's own mesh, GIFTI (see :mod:`encoding.native_mesh`)
+    mesh/                    a native-mesh surface study's own mesh, GIFTI (see :mod:`encoding.io.native_mesh`)
 
 A surface study (``study.json``'s ``"mesh"``, see :mod:`encoding.surface`) has
 vertices for voxels: ``hemi``, ``vertex`` in ``voxels.tsv``, no mask.
@@ -27,10 +27,11 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .atomic import atomic_directory
-from .errors import InputError
+from encoding.base.atomic import atomic_directory
+from encoding.base.errors import InputError
+from encoding.base.tsv import read_tsv, write_tsv
+
 from .surface import check_surface_voxels, study_mesh
-from .tsv import read_tsv, write_tsv
 
 FORMAT_VERSION = 1
 ARRAY_FILES = ("stimuli_train", "stimuli_test", "responses_train", "responses_test")

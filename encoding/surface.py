@@ -5,12 +5,12 @@ A *surface study* is the study directory of :mod:`encoding.study` with
 * ``study.json``: ``"mesh"`` names the mesh, one of :data:`MESHES` (FreeSurfer's
   ``fsaverage5``, ``fsaverage6``, ``fsaverage``) or ``"native"`` with
   ``"n_vertices": {"left": n, "right": n}`` (the user's own mesh; imported with its files, it lives in the
-  study's ``mesh/``, listed in ``"mesh_files"``: :mod:`encoding.native_mesh`);
+  study's ``mesh/``, listed in ``"mesh_files"``: :mod:`encoding.io.native_mesh`);
 * ``voxels.tsv``: ``hemi`` (``left``/``right``) and ``vertex`` (0-based index
   into that hemisphere's mesh) where a volume study has ``i, j, k``; ``x, y``
   are the vertex's place on the mesh's *flat* patch (:func:`flat_xy`), so every
   command that draws from x, y works unchanged;
-* no ``mask.nii.gz``: per-vertex maps are GIFTI files (:mod:`encoding.gifti`).
+* no ``mask.nii.gz``: per-vertex maps are GIFTI files (:mod:`encoding.io.gifti`).
 
 Flat positions: nilearn's fsaverage5 ``flat`` mesh (the pycortex-style cut and
 flattened hemisphere, z = 0 on the patch) in mm (a native mesh: its own flat
@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
+from encoding.base.errors import InputError
 
 HEMIS = ("left", "right")
 #: Vertices per hemisphere of FreeSurfer's icosahedral template meshes.

@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from encoding.errors import InputError
+from encoding.base.errors import InputError
 
 if TYPE_CHECKING:
     from encoding.study import Study

@@ -13,8 +13,8 @@ from typing import Sequence
 
 import numpy as np
 
-from encoding.errors import InputError
-from encoding.images import image_files
+from encoding.base.errors import InputError
+from encoding.io.images import image_files
 
 
 def _as_rgb(batch: np.ndarray, where) -> np.ndarray:

@@ -1,6 +1,6 @@
 """Layered ConvNets: named layers of a torchvision network, read in one forward pass.
 
-Layer contract (see docs/DESIGN.md): for ``alexnet`` the seven layers are the
+Layer contract (docs/formats.md): for ``alexnet`` the seven layers are the
 ReLU outputs ``features.1`` (conv1), ``features.4`` (conv2), ``features.7``
 (conv3), ``features.9`` (conv4), ``features.11`` (conv5), ``classifier.2``
 (fc6) and ``classifier.5`` (fc7), taken with
@@ -30,10 +30,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from encoding.errors import InputError
-from encoding.hardware import fast_path, resolve_device
-
-from .weights import build_architecture, load_weights
+from encoding.base.errors import InputError
+from encoding.base.hardware import fast_path, resolve_device
+from features.weights import build_architecture, load_weights
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
@@ -292,7 +291,7 @@ def load_convnet(
         Override the network's input size (224 alexnet, 227 caffenet).
     compute_dtype : {"bfloat16", "float16", "float32"}, optional
         Force the dtype of the fast path (``net(images, fast=True)``); by default
-        :func:`encoding.hardware.fast_path` picks it from what ``device`` runs natively.
+        :func:`encoding.base.hardware.fast_path` picks it from what ``device`` runs natively.
     aspect : {"stretch", "pad"}
         How a non-square image becomes the square input (:class:`Preprocessing`).
 

@@ -20,13 +20,12 @@ from typing import Callable, Iterator, Sequence
 import numpy as np
 import torch
 
-from encoding.errors import InputError
-from encoding.info import versions
-from encoding.hardware import gabor_fast_path
-
-from .convnet import FAST_PATH_MIN_R, LayeredConvNet, fast_path_agreement, load_convnet
-from .store import DTYPES, MANIFEST, FeatureStore, StoreWriter, check_existing, fingerprint
-from .weights import sidecar_note
+from encoding.base.errors import InputError
+from encoding.base.hardware import gabor_fast_path
+from encoding.base.sys_info import versions
+from features.convnet import FAST_PATH_MIN_R, LayeredConvNet, fast_path_agreement, load_convnet
+from features.store import DTYPES, MANIFEST, FeatureStore, StoreWriter, check_existing, fingerprint
+from features.weights import sidecar_note
 
 
 class FeatureSource:
@@ -119,7 +118,7 @@ class GaborSource(FeatureSource):
     """One space, ``gabor``: the Kay et al. (2008) pyramid of :mod:`features.gabor`.
 
     With ``fast=True`` the projection runs in bfloat16 where the device has it
-    natively (:func:`encoding.hardware.fast_path`; per-channel r >= 0.995 with
+    natively (:func:`encoding.base.hardware.fast_path`; per-channel r >= 0.995 with
     float32, bench/bench_gabor.py), in float32 otherwise, and says which.
     """
 

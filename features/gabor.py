@@ -48,7 +48,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from encoding.errors import InputError
+from encoding.base.errors import InputError
 from features.luminance import uint8_images_to_lightness
 
 NONLINEARITIES = ("log1p", "log", "sqrt", "none")
@@ -206,7 +206,7 @@ PRESETS = {
 }
 
 
-def _apply_nonlinearity(energy: torch.Tensor, name: str) -> torch.Tensor:
+def apply_nonlinearity(energy: torch.Tensor, name: str) -> torch.Tensor:
     if name == "log1p":
         return torch.log1p(energy)
     if name == "log":
@@ -452,7 +452,7 @@ class GaborPyramid:
         with torch.no_grad(), tqdm(total=n, unit="img", desc="gabor", disable=not progress or n <= self.batch_size) as bar:
             for start in range(0, n, self.batch_size):
                 lum = self.luminance(images[start:start + self.batch_size])
-                features = _apply_nonlinearity(self.energies(lum), self.params.nonlinearity)
+                features = apply_nonlinearity(self.energies(lum), self.params.nonlinearity)
                 out[start:start + len(lum)] = features.cpu()
                 bar.update(len(lum))
         return out

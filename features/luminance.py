@@ -11,7 +11,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from encoding.errors import InputError
+from encoding.base.errors import InputError
 
 #: Relative luminance Y of linear sRGB (the row of pymoten's, and skimage's, RGB -> XYZ matrix).
 SRGB_TO_Y = (0.212671, 0.715160, 0.072169)

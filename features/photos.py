@@ -102,7 +102,7 @@ class PhotoLibrary:
     objects: tuple[Source, ...]
 
 
-def _pyramid(planes: np.ndarray) -> tuple[np.ndarray, ...]:
+def block_mean_pyramid(planes: np.ndarray) -> tuple[np.ndarray, ...]:
     """Block-mean pyramid of (C, h, w) planes, so that resampling never shrinks by 2x or more (no aliasing)."""
     while max(planes.shape[1:]) > MAX_SIDE:
         planes = _halve(planes)
@@ -160,7 +160,7 @@ def _clean(mask: np.ndarray, radius: int = 2) -> np.ndarray:
 
 def background(name: str, image: np.ndarray, regions, weight: float, scale=(0.55, 1.0)) -> Source:
     """A photo that fills the frame, cropped at ``scale`` of its short side."""
-    return Source(name, (Photo(name, _pyramid(_planes(image)), tuple(regions)),), weight, scale)
+    return Source(name, (Photo(name, block_mean_pyramid(_planes(image)), tuple(regions)),), weight, scale)
 
 
 def cutout(name: str, image: np.ndarray, mask: np.ndarray, regions, feather: float | None = None) -> Photo:
@@ -184,7 +184,7 @@ def cutout(name: str, image: np.ndarray, mask: np.ndarray, regions, feather: flo
             t, l, b, rr = r.box
             box = (t - top, l - left, b - top, rr - left)
         shifted.append(replace(r, box=box))
-    return Photo(name, _pyramid(planes), tuple(shifted), has_alpha=True)
+    return Photo(name, block_mean_pyramid(planes), tuple(shifted), has_alpha=True)
 
 
 def _sample_image(name: str) -> np.ndarray:

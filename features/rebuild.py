@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from encoding.errors import InputError
+from encoding.base.errors import InputError
 
 
 @dataclass

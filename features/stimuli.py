@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .photos import Photo, PhotoLibrary, Region, Source, load_library
+from features.photos import Photo, PhotoLibrary, Region, Source, load_library
 
 #: The 19 categories of the category-indicator ("19-Cat") baseline.
 CATEGORY_NAMES: tuple[str, ...] = (
@@ -134,7 +134,7 @@ def resample(
     return left_px
 
 
-def _jitter(planes: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+def colour_jitter(planes: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """Photographic colour variation of (1 or 3, h, w) planes -> RGB (3, h, w).
 
     Exposure, contrast, saturation and white balance are all linear in the
@@ -196,7 +196,7 @@ def compose(index: int, size: int = 128, seed: int = 0, library: PhotoLibrary | 
     side = rng.uniform(*src.scale) * min(h, w)
     top, left = rng.uniform(0, h - side), rng.uniform(0, w - side)
     flip = bool(rng.random() < 0.5)
-    canvas = _jitter(resample(photo, top, left, side, side, size, size, flip), rng)  # (3, size, size)
+    canvas = colour_jitter(resample(photo, top, left, side, side, size, size, flip), rng)  # (3, size, size)
     scale = size / side
     regions = [(r, _project(r.box or (0, 0, h, w), top, left, scale, size, flip)) for r in photo.regions]
     placed = [(src.name, photo, 0, 0, np.ones((size, size), bool), regions)]
@@ -213,7 +213,7 @@ def compose(index: int, size: int = 128, seed: int = 0, library: PhotoLibrary | 
         cy, cx = rng.uniform(0.12, 0.88, size=2) * size
         flip = bool(rng.random() < 0.5)
         planes = resample(photo, 0, 0, h, w, out_h, out_w, flip)
-        rgb = _jitter(planes[:-1], rng)
+        rgb = colour_jitter(planes[:-1], rng)
         alpha = planes[-1] * np.float32(1 / 255)
         otop, oleft = int(round(cy - out_h / 2)), int(round(cx - out_w / 2))
         # the part of the cut-out that falls inside the frame

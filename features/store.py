@@ -1,6 +1,6 @@
 """The feature store: one ``<space>.npy`` per feature space plus ``manifest.json``.
 
-Layout (contract, docs/DESIGN.md "Feature store")::
+Layout (contract, docs/formats.md "Feature store")::
 
     manifest.json     what made the features (model, weights, preprocessing,
                       images_sha256, dtype, layers) and their shapes
@@ -28,7 +28,7 @@ from typing import Callable, Mapping
 
 import numpy as np
 
-from encoding.errors import InputError
+from encoding.base.errors import InputError
 
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"

@@ -5,8 +5,8 @@ simulate -> extract AlexNet, Gabor, categories -> fit ConvNet and Baseline ->
 ROI report -> flatmaps -> voxel tuning -> the page. Each step writes its own
 directory under ``out``; the demo prints where each is, the headline table,
 and the headline table beside the seed's Table 9.1
-(:func:`encoding.seed_comparison.seed_comparison`), and ends with the path of
-the page (``page/index.html``, :mod:`encoding.page`) that shows it all.
+(:func:`encoding.report.seed_comparison.seed_comparison`), and ends with the path of
+the page (``page/index.html``, :mod:`encoding.page.analysis_page`) that shows it all.
 """
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ import json
 import time
 from pathlib import Path
 
-from encoding.seed_comparison import seed_comparison
+from encoding.report.seed_comparison import seed_comparison
 
 
 def run_demo(out: str | Path = "demo_out", preset: str = "small", seed: int = 0, weights: str = "random",
@@ -23,14 +23,13 @@ def run_demo(out: str | Path = "demo_out", preset: str = "small", seed: int = 0,
     """Run every step into ``out``; return the directory of each step."""
     import shutil
 
+    from encoding.base.errors import InputError
+    from encoding.page.analysis_page import write_page
+    from encoding.report.write import write_report
     from features.extract import extract_study
+    from encoding.viz.fit_figures import write_figures
+    from p2v.fit.pipeline import fit_study
     from p2v.simulate import simulate_preset
-
-    from encoding.errors import InputError
-    from p2v.figures import write_figures
-    from p2v.pipeline import fit_study
-    from encoding.page import write_page
-    from encoding.report import write_report
     from p2v.tuning import run_tuning
 
     out = Path(out)

@@ -20,8 +20,8 @@ import tomllib
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-from encoding.errors import InputError
-from encoding.p_snr_sources import DEFAULT_P_SNR_FROM, P_SNR_SOURCES
+from encoding.base.errors import InputError
+from encoding.reliability.p_snr_sources import DEFAULT_P_SNR_FROM, P_SNR_SOURCES
 
 NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
 STUDY_FILES = ("study.json", "stimuli_train.npy", "stimuli_test.npy", "responses_train.npy", "responses_test.npy",
@@ -244,7 +244,7 @@ def check_plan_inputs(plan: SweepPlan) -> None:
                 raise InputError(f"subject {subject.name}, model {model.name}: {plan.store_path(subject, model)} is "
                                  "not a feature store (manifest.json is missing)", plan.path)
     if plan.device.startswith("cuda") or plan.device.startswith("mps"):
-        from encoding.hardware import resolve_device
+        from encoding.base.hardware import resolve_device
 
         resolve_device(plan.device)
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 from tqdm.auto import tqdm
 
-from encoding.errors import InputError
+from encoding.base.errors import InputError
 from encoding.study import Categories, save_study
 from features.stimuli import study_stimuli
 from synthetic_fmri.generator import PRESETS, Design, Replicated, SourceSpace, simulate_replicated

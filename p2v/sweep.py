@@ -1,12 +1,12 @@
 """``p2v sweep --plan PLAN.toml``: runs a plan's units (:mod:`p2v.plan`), one summary.
 
 The extractions and fits of the plan are followed by the ROI report of each subject (``reports/<subject>``, through
-:func:`encoding.report.write_report`), its page (``pages/<subject>/index.html``, :func:`encoding.page.write_page`),
-a table across the sweep (``summary.md``, ``summary.csv``, through :func:`encoding.report.roi_table`) and
+:func:`encoding.report.write.write_report`), its page (``pages/<subject>/index.html``, :func:`encoding.page.analysis_page.write_page`),
+a table across the sweep (``summary.md``, ``summary.csv``, through :func:`encoding.report.roi_table.roi_table`) and
 ``index.html`` linking to every subject's page above that table.
 
 Resuming. Each unit's output directory is built atomically (feature stores by
-:class:`features.store.StoreWriter`, fits by :func:`encoding.atomic.atomic_directory`),
+:class:`features.store.StoreWriter`, fits by :func:`encoding.base.atomic.atomic_directory`),
 and a finished unit leaves ``state/<kind>--<subject>--<name>.json`` holding the
 fingerprint of what made it: the plan's settings, the study's files (size and
 modification time) and, for a fit, the fingerprints of its feature stores. A
@@ -18,7 +18,7 @@ same run.
 Engines: in this process, one unit at a time (nothing needs Dask); or on a
 Dask cluster (``client``, ``scheduler`` address or ``workers`` count), where
 extractions are tasks on the workers and fits are split into
-:mod:`p2v.distributed` units, several fits at once.
+:mod:`p2v.fit.distributed` units, several fits at once.
 """
 from __future__ import annotations
 
@@ -36,8 +36,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from encoding.atomic import atomic_file
-
+from encoding.base.atomic import atomic_file
 from p2v.plan import SweepPlan, Unit, check_plan_inputs, is_done, load_plan, plan_units, unit_fingerprint
 
 
@@ -73,7 +72,7 @@ def _extraction_args(plan: SweepPlan, unit: Unit) -> tuple:
 
 
 def _run_fit(plan: SweepPlan, unit: Unit, client) -> None:
-    from p2v.pipeline import fit_study
+    from p2v.fit.pipeline import fit_study
 
     stores = [plan.store_path(unit.subject, plan.model(m)) for m in unit.spec.models]
     o = plan.fit
@@ -99,7 +98,7 @@ class SweepResult:
 
     out: Path
     outcomes: list[UnitOutcome]
-    table: object | None  # encoding.report.ROITable over every finished fit
+    table: object | None  # encoding.report.roi_table.ROITable over every finished fit
     reports: dict[str, Path] = field(default_factory=dict)
 
     def count(self, status: str) -> int:
@@ -173,7 +172,7 @@ def run_sweep(
         if client is None and scheduler is None and workers is None:
             _run_in_process(plan, units, force, finish)
         else:
-            from p2v.distributed import dask_client
+            from p2v.fit.distributed import dask_client
 
             with dask_client(client, scheduler, workers) as dask:
                 _run_on_dask(plan, units, force, finish, dask)
@@ -225,7 +224,7 @@ def _run_on_dask(plan: SweepPlan, units: Sequence[Unit], force: bool, finish, cl
     runs them again elsewhere (an interrupted extraction resumes from its
     last checkpoint), so the sweep still completes.
     """
-    from p2v.distributed import n_workers
+    from p2v.fit.distributed import n_workers
 
     extracting: dict[Path, object] = {}  # store path -> future of its extraction
     for unit in (u for u in units if u.kind == "extract"):
@@ -285,9 +284,11 @@ def _run_on_dask(plan: SweepPlan, units: Sequence[Unit], force: bool, finish, cl
 
 def _summarise(plan: SweepPlan, outcomes: list[UnitOutcome], verbose: bool = True) -> SweepResult:
     """ROI report and page per subject, the table across the sweep, its index page, and units.tsv."""
-    from encoding.page import write_page
-    from encoding.report import load_fit, roi_table, study_rois, write_report
-    from encoding.tsv import write_tsv
+    from encoding.base.tsv import write_tsv
+    from encoding.fit import load_fit, study_rois
+    from encoding.page.analysis_page import write_page
+    from encoding.report.roi_table import roi_table
+    from encoding.report.write import write_report
 
     order = {(u.kind, u.subject.name, u.spec.name): k for k, u in enumerate(plan_units(plan))}
     outcomes = sorted(outcomes, key=lambda o: order[(o.kind, o.subject, o.name)])
@@ -315,7 +316,7 @@ def _summarise(plan: SweepPlan, outcomes: list[UnitOutcome], verbose: bool = Tru
                           n_test=[f.n_test for f in fits], p=[f.p_threshold for f in fits])
         counts = ", ".join(f"{sum(o.status == s for o in outcomes)} {s}" for s in ("done", "skipped", "failed"))
         markdown = f"# Sweep {plan.out.name}\n\nUnits: {counts}.\n\n" + table.to_markdown()
-        from encoding.page import index_page
+        from encoding.page.analysis_page import index_page
 
         pages = [(name, f"pages/{name}/index.html") for name in reports]
         index = index_page(f"Sweep {plan.out.name}", pages, table.to_markdown(), note=f"Units: {counts}.")

@@ -35,13 +35,12 @@ from typing import Sequence
 import numpy as np
 import torch
 
-from encoding.atomic import atomic_directory, atomic_file
-from encoding.errors import InputError
-from encoding.extremes import Extremes, update_extremes
-from encoding.report import FitDirectory, load_fit, study_rois
+from encoding.base.atomic import atomic_directory, atomic_file
+from encoding.base.errors import InputError
+from encoding.fit import FitDirectory, load_fit, study_rois
+from encoding.model.extremes import Extremes, update_extremes
 from features.collections import open_collection
 from features.rebuild import StreamSource, check_reproduces, rebuild_source
-
 
 # ---------------------------------------------------------------- voxel models
 
@@ -363,8 +362,8 @@ def resume_or_start(ckpt: Path, config: dict, n_voxels: int, k: int, n_images: i
 
 def _write_outputs(result: TuningResult, coll, config: dict, streams, seconds_stream: float, streamed: int, t0: float,
                    force: bool) -> None:
-    from encoding.figures import plot_montage
-    from encoding.tsv import write_tsv
+    from encoding.base.tsv import write_tsv
+    from encoding.viz.montage import plot_montage
 
     k = result.top_index.shape[1]
     index = np.concatenate([result.top_index, result.bottom_index], axis=1)  # (V, 2k)

@@ -24,9 +24,10 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from encoding.atomic import atomic_directory
-from encoding.errors import InputError
-from encoding.report import FitDirectory, ROITable, load_fit
+from encoding.base.atomic import atomic_directory
+from encoding.base.errors import InputError
+from encoding.fit import FitDirectory, load_fit
+from encoding.report.roi_table import ROITable
 
 
 @dataclass(frozen=True)
@@ -141,7 +142,7 @@ def _num(value: float) -> str:
 
 
 def best_layer_table(fits: Sequence[FitDirectory], labels: Sequence[str], rois: Sequence[str]) -> BestLayerTable:
-    """The :class:`BestLayerTable` of fits already read (:func:`encoding.report.load_fit`)."""
+    """The :class:`BestLayerTable` of fits already read (:func:`encoding.fit.load_fit`)."""
     spaces = list(dict.fromkeys(s for fit in fits for s in fit.spaces))
     shape = (len(fits), len(rois))
     n_significant = np.zeros(shape, dtype=int)
@@ -283,11 +284,11 @@ def compare_weight_sets(
     ``machine`` (what ran it) and ``prior_steps`` (``p2v`` arguments and seconds of steps that made the
     study) are recorded as given.
     """
+    from encoding.report.write import write_report
+    from encoding.study import load_study
     from features.extract import extract_study
     from features.store import describe_weights, open_store
-    from p2v.pipeline import fit_study
-    from encoding.report import write_report
-    from encoding.study import load_study
+    from p2v.fit.pipeline import fit_study
 
     study, out = Path(study), Path(out)
     check_weight_sets(weight_sets, layers)

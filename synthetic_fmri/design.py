@@ -8,7 +8,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Mapping
 
-from .layout import ROIS
+from synthetic_fmri.layout import ROIS
 
 
 @dataclass

@@ -1,5 +1,8 @@
 """Synthetic fMRI with known ground truth, built from any feature spaces.
 
+Over 450 lines: one generative model whose steps (sources, signals, mixtures, presentations, truth) draw from one
+random stream in a fixed order, so they stay together in that order.
+
 Each voxel has a true *source*: one feature space (a network layer, Gabor energy,
 or category indicators) whose z-scored features, weighted, give its noise-free
 response to every image. The layer a voxel draws from rises along the ROI
@@ -14,7 +17,7 @@ voxel's ``space`` stays the one it was drawn from):
 
 - ``signal``: presentation r of image n gives ``snr * s[n] + e``, with ``s`` the
   unit-variance signal and ``e`` unit-variance Gaussian noise (so ``snr`` is the
-  ratio of signal sd to noise sd, as :func:`encoding.reliability.snr` estimates it).
+  ratio of signal sd to noise sd, as :func:`encoding.reliability.measures.snr` estimates it).
 - ``noise``: ``e`` alone (``snr`` 0, ``space`` empty).
 - ``nonstationary``: the image tuning does not repeat: each presentation draws the
   signal of a different, random image order, so responses do not repeat across
@@ -62,9 +65,8 @@ from typing import Mapping
 import numpy as np
 
 from encoding.study import Categories, Study
-
-from .design import FMRI_LIKE, PRESETS, Design  # noqa: F401  (the presets, re-exported)
-from .layout import Layout, cortex_layout
+from synthetic_fmri.design import FMRI_LIKE, PRESETS, Design  # noqa: F401  (the presets, re-exported)
+from synthetic_fmri.layout import Layout, cortex_layout
 
 
 @dataclass
@@ -327,23 +329,67 @@ def simulate_replicated(
         Where the voxels sit (default: the flat synthetic sheet of ``design``'s ROIs); a surface layout
         (:func:`synthetic_fmri.surface_layout.fsaverage_layout`) makes a surface study.
     """
-    import nibabel as nib
-
-    spaces = {k: v if isinstance(v, SourceSpace) else SourceSpace(np.asarray(v), (np.asarray(v).shape[1],)) for k, v in spaces.items()}
-    layers = layers or [k for k in spaces if k not in ("gabor", "categories")]
-    if not layers:
-        raise ValueError("simulate_study needs at least one network layer among the spaces")
-    n_train, n_test = len(stimuli_train), len(stimuli_test)
-    for space_name, src in spaces.items():
-        if src.features.shape[0] != n_train + n_test:
-            raise ValueError(f"space {space_name} has {src.features.shape[0]} rows, expected {n_train + n_test}")
+    spaces, layers = _checked_spaces(spaces, layers, len(stimuli_train) + len(stimuli_test))
+    n_train = len(stimuli_train)
     rng = np.random.default_rng(seed)
     layout = layout or cortex_layout(design.voxels_per_roi, tuple(design.rois))
     names = list(categories.names) if categories is not None else None
     kind, space, snr = assign_sources(layout, layers, design, "gabor" in spaces, names, rng)
-    n_all, n_vox = n_train + n_test, layout.n_voxels
+    signal = voxel_signals(spaces, categories, layout, space, rng)
+    mixture = _mix_sources(spaces, design, kind, space, signal, rng) if design.mixture_share > 0 else None
+    dominant, share_of = _dominant_sources(kind, space, mixture, design)
+    if design.baseline_mix:
+        _mix_baselines(signal, space, layout, layers, design, spaces, categories, names, rng, dominant, share_of)
+    _add_unexplained(signal, share_of, layout, kind, design, rng)
+    responses_train = presentations(signal[:n_train], kind, snr, design.repeats_train, rng)
+    responses_test = presentations(signal[n_train:], kind, snr, design.repeats_test, rng)
+    replicate = None
+    if test_replicate:
+        # its own stream, drawn after everything else: the study is the same with or without it
+        replicate = presentations(signal[n_train:], kind, snr, design.repeats_test,
+                                  np.random.default_rng([seed, _REPLICATE_STREAM]))
+    truth = {"voxel": np.arange(layout.n_voxels), "kind": kind, "space": space, "snr": snr,
+             "stationary": kind != "nonstationary", "dominant": dominant, "dominant_share": share_of}
+    if mixture is not None:
+        truth["mixture_share"] = mixture
+    voxels = _voxel_table(layout, truth)
+    surface = {"mesh": layout.mesh} if layout.mesh is not None else {}
+    study = Study(
+        name=name,
+        subject=subject,
+        rois=list(design.rois),
+        stimuli_train=np.asarray(stimuli_train, dtype=np.uint8),
+        stimuli_test=np.asarray(stimuli_test, dtype=np.uint8),
+        responses_train=responses_train,
+        responses_test=responses_test,
+        voxels=voxels,
+        categories=categories,
+        truth=truth,
+        mask=None if surface else _mask_image(layout),
+        metadata={**surface, "synthetic": True, "seed": seed, "design": _design_metadata(design), "layers": layers},
+    )
+    return Replicated(study, replicate, _expected_test(signal[n_train:], kind, snr))
 
-    signal = np.zeros((n_all, n_vox))
+
+def _checked_spaces(spaces, layers: list[str] | None, n_images: int) -> tuple[dict[str, SourceSpace], list[str]]:
+    """``spaces`` as :class:`SourceSpace` objects with one row per image, and the network layers in order."""
+    spaces = {k: v if isinstance(v, SourceSpace) else SourceSpace(np.asarray(v), (np.asarray(v).shape[1],))
+              for k, v in spaces.items()}
+    layers = layers or [k for k in spaces if k not in ("gabor", "categories")]
+    if not layers:
+        raise ValueError("simulate_study needs at least one network layer among the spaces")
+    for space_name, src in spaces.items():
+        if src.features.shape[0] != n_images:
+            raise ValueError(f"space {space_name} has {src.features.shape[0]} rows, expected {n_images}")
+    return spaces, layers
+
+
+def voxel_signals(spaces: Mapping[str, SourceSpace], categories: Categories | None, layout: Layout,
+                  space: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """(N, V) image-locked signals, unit variance: each voxel's from its source space (``space``), a
+    category voxel's from its ROI's preferred category; noise voxels 0."""
+    names = list(categories.names) if categories is not None else None
+    signal = np.zeros((len(next(iter(spaces.values())).features), layout.n_voxels))
     for space_name in list(spaces) + (["categories"] if categories is not None else []):
         members = np.flatnonzero(space == space_name)
         if len(members) == 0:
@@ -356,9 +402,13 @@ def simulate_replicated(
                 signal[:, sub] = category_signals(labels, preferred, len(sub), rng)
         else:
             signal[:, members] = source_signals(spaces[space_name], len(members), rng)
+    return signal
 
-    mixture = _mix_sources(spaces, design, kind, space, signal, rng) if design.mixture_share > 0 else None
-    # The source that gives a voxel most of its image-locked variance, and its share (truth.tsv's dominant*)
+
+def _dominant_sources(kind: np.ndarray, space: np.ndarray, mixture: np.ndarray | None,
+                      design: Design) -> tuple[np.ndarray, np.ndarray]:
+    """The source that gives each voxel most of its image-locked variance, and its share (truth.tsv's
+    ``dominant``, ``dominant_share``), before the baselines and the unexplained share are mixed in."""
     dominant = space.copy()
     share_of = np.where(kind == "noise", np.nan, 1.0)
     if mixture is not None:
@@ -366,81 +416,52 @@ def simulate_replicated(
         pair = np.array(design.mixture_spaces, dtype=object)
         dominant[mixed] = np.where(mixture[mixed] >= 0.5, pair[0], pair[1])
         share_of[mixed] = np.maximum(mixture[mixed], 1 - mixture[mixed])
+    return dominant, share_of
 
-    if design.baseline_mix:
-        _mix_baselines(signal, space, layout, layers, design, spaces, categories, names, rng, dominant, share_of)
+
+def _add_unexplained(signal: np.ndarray, share_of: np.ndarray, layout: Layout, kind: np.ndarray, design: Design,
+                     rng: np.random.Generator) -> None:
+    """Per ROI of ``design.feature_share``, mix image-locked variance that no space explains into the signal
+    (in place; the share drawn per voxel from a gamma when ``feature_share_shape`` > 0)."""
+    n_images = signal.shape[0]
     for roi, share in design.feature_share.items():
         members = np.flatnonzero((layout.roi == roi) & (kind != "noise"))
-        unexplained = rng.standard_normal((n_all, len(members)))  # image-locked, outside every space
+        unexplained = rng.standard_normal((n_images, len(members)))  # image-locked, outside every space
         k = design.feature_share_shape
         share = np.minimum(rng.gamma(k, share / k, len(members)), 1.0) if k > 0 else share
         signal[:, members] = _standardise(np.sqrt(share) * signal[:, members] + np.sqrt(1 - share) * unexplained)
         share_of[members] *= share
 
-    responses = {
-        "train": presentations(signal[:n_train], kind, snr, design.repeats_train, rng),
-        "test": presentations(signal[n_train:], kind, snr, design.repeats_test, rng),
-    }
-    replicate = None
-    if test_replicate:
-        # its own stream, drawn after everything else: the study is the same with or without it
-        replicate = presentations(signal[n_train:], kind, snr, design.repeats_test,
-                                  np.random.default_rng([seed, _REPLICATE_STREAM]))
 
-    expected_test = signal[n_train:] * snr
+def _expected_test(signal_test: np.ndarray, kind: np.ndarray, snr: np.ndarray) -> np.ndarray:
+    """Each test image's expected response, E[presentation | image]; a non-stationary voxel's is its mean."""
+    expected = signal_test * snr
     nonstat = kind == "nonstationary"
-    expected_test[:, nonstat] = expected_test[:, nonstat].mean(0)
+    expected[:, nonstat] = expected[:, nonstat].mean(0)
+    return expected
 
-    voxels = {
-        "voxel": np.arange(n_vox),
-        "roi": layout.roi,
-        "x": layout.x,
-        "y": layout.y,
-        "i": layout.ijk[:, 0],
-        "j": layout.ijk[:, 1],
-        "k": layout.ijk[:, 2],
-    }
-    truth = {
-        "voxel": np.arange(n_vox),
-        "kind": kind,
-        "space": space,
-        "snr": snr,
-        "stationary": kind != "nonstationary",
-        "dominant": dominant,
-        "dominant_share": share_of,
-    }
-    if mixture is not None:
-        truth["mixture_share"] = mixture
-    surface = {}
-    if layout.mesh is not None:  # vertices, not voxels: hemi and vertex where a volume has i, j, k; no mask
+
+def _voxel_table(layout: Layout, truth: dict) -> dict[str, np.ndarray]:
+    """voxels.tsv's columns; on a surface, ``hemi`` and ``vertex`` (also added to ``truth``) replace i, j, k."""
+    voxels = {"voxel": np.arange(layout.n_voxels), "roi": layout.roi, "x": layout.x, "y": layout.y}
+    if layout.mesh is not None:
         for table in (voxels, truth):
             table.update(hemi=layout.hemi, vertex=layout.vertex)
-        for c in "ijk":
-            del voxels[c]
-        surface = {"mesh": layout.mesh}
     else:
-        mask = np.zeros(layout.volume_shape, dtype=np.uint8)
-        mask[tuple(layout.ijk.T)] = 1
-    study = Study(
-        name=name,
-        subject=subject,
-        rois=list(design.rois),
-        stimuli_train=np.asarray(stimuli_train, dtype=np.uint8),
-        stimuli_test=np.asarray(stimuli_test, dtype=np.uint8),
-        responses_train=responses["train"],
-        responses_test=responses["test"],
-        voxels=voxels,
-        categories=categories,
-        truth=truth,
-        mask=None if surface else nib.Nifti1Image(mask, affine=np.diag([2.0, 2.0, 2.0, 1.0])),
-        metadata={
-            **surface,
-            "synthetic": True,
-            "seed": seed,
-            "design": {k: (list(v) if isinstance(v, tuple) else dict(v) if isinstance(v, Mapping) else v)
-                       for k, v in design.__dict__.items()
-                       if design.mixture_share > 0 or not k.startswith("mixture_")},  # as before without mixtures
-            "layers": layers,
-        },
-    )
-    return Replicated(study, replicate, expected_test)
+        voxels.update(i=layout.ijk[:, 0], j=layout.ijk[:, 1], k=layout.ijk[:, 2])
+    return voxels
+
+
+def _mask_image(layout: Layout):
+    """The volume layout's mask, 2 mm voxels."""
+    import nibabel as nib
+
+    mask = np.zeros(layout.volume_shape, dtype=np.uint8)
+    mask[tuple(layout.ijk.T)] = 1
+    return nib.Nifti1Image(mask, affine=np.diag([2.0, 2.0, 2.0, 1.0]))
+
+
+def _design_metadata(design: Design) -> dict:
+    """study.json's ``design``: the design's fields as JSON (the mixture fields only when it mixes, as before)."""
+    return {k: (list(v) if isinstance(v, tuple) else dict(v) if isinstance(v, Mapping) else v)
+            for k, v in design.__dict__.items() if design.mixture_share > 0 or not k.startswith("mixture_")}

@@ -30,8 +30,7 @@ from __future__ import annotations
 import numpy as np
 
 from encoding.surface import HEMIS, Hemisphere, flat_xy, load_mesh
-
-from .layout import ROIS, Layout
+from synthetic_fmri.layout import ROIS, Layout
 
 #: Group locations (MNI mm, left hemisphere; right: x mirrored) of the ROIs grown from a seed vertex.
 CENTROIDS = {

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
-from encoding.tsv import write_tsv
+from encoding.base.tsv import write_tsv
 
 
 def write_fake_fit(out: Path, study: Path, roi, stationary, test_r, best, significant, spaces, rng,

@@ -13,7 +13,7 @@ from pathlib import Path
 import nibabel as nib
 import numpy as np
 
-from encoding.tsv import write_tsv
+from encoding.base.tsv import write_tsv
 
 LEVELS = {"left": 3, "right": 2}
 CENTRE_X = {"left": -45.0, "right": 45.0}

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from encoding.errors import InputError
+from encoding.base.errors import InputError
 from encoding.study import Categories, Study, load_study, save_study
 from features.categories import CategoryFeatures, category_features, labels_to_features
 

@@ -8,9 +8,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-import encoding.importing
+import encoding.io.volume
 from p2v.cli import main
-from test_nifti import _order, inputs  # noqa: F401  (the fixture: small betas, orders, stimuli and masks)
+from test_nifti import write_order, inputs  # noqa: F401  (the fixture: small betas, orders, stimuli and masks)
 
 
 def _argv(paths, out):
@@ -27,10 +27,10 @@ def test_bad_hand_over_is_refused_before_any_beta_is_read(inputs, tmp_path, monk
     if bad == "image index past the stimuli":
         order = truth["order_test"].copy()
         order[-1] = 99  # the test split has 3 images
-        _order(paths["order_test"], order)
+        write_order(paths["order_test"], order)
         names = "order_test.tsv"
     elif bad == "fewer rows than volumes":
-        _order(paths["order_train"], truth["order_train"][:-1])
+        write_order(paths["order_train"], truth["order_train"][:-1])
         names = "order_train.tsv"
     else:
         out.mkdir()
@@ -39,7 +39,7 @@ def test_bad_hand_over_is_refused_before_any_beta_is_read(inputs, tmp_path, monk
     def no_betas(*args, **kwargs):
         raise AssertionError("a beta was read before the inputs were checked")
 
-    monkeypatch.setattr(encoding.importing, "gather_responses", no_betas)
+    monkeypatch.setattr(encoding.io.volume, "gather_responses", no_betas)
     before = sorted(p.name for p in tmp_path.iterdir())
     assert main(_argv(paths, out)) == 2
     err = capsys.readouterr().err.strip()
@@ -75,9 +75,9 @@ def _forbid(monkeypatch, module, name: str) -> None:
     (["--voxel-batch", "0"], "--voxel-batch must be at least 1"),
 ])
 def test_fit_refuses_before_reading_a_response(tiny_job, tmp_path, monkeypatch, capsys, extra, expect):
-    import p2v.pipeline
+    import p2v.fit.pipeline
 
-    _forbid(monkeypatch, p2v.pipeline, "usable_voxels")  # the first read of the responses
+    _forbid(monkeypatch, p2v.fit.pipeline, "usable_voxels")  # the first read of the responses
     _refused_before(capsys, ["fit", "--study", str(tiny_job.study), "--features", str(tiny_job.gabor), *extra,
                              "--out", str(tmp_path / "F")], expect)
     assert not (tmp_path / "F").exists()

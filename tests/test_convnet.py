@@ -7,15 +7,17 @@ layers read by slicing ``model.features`` / ``model.classifier``.
 from __future__ import annotations
 
 import hashlib
+import urllib.error
 
 import numpy as np
+
 import pytest
 import torch
 import torch.nn.functional as F
 import torchvision
 
-from encoding.errors import InputError
-from encoding.hardware import fast_path
+from encoding.base.errors import InputError
+from encoding.base.hardware import fast_path
 from features.caffenet import CAFFENET_LAYERS, CaffeNet
 from features.convnet import FAST_PATH_MIN_R, fast_path_agreement, load_convnet
 from features.weights import ALEXNET_LAYERS, state_dict_sha256
@@ -178,7 +180,7 @@ def test_fast_path_agrees_with_fp32(name, alexnet, caffenet, images):
     # terms (sqrt(n) u in practice, times E[x^2] / var x <= pi / (pi - 1) for ReLU outputs), each side
     rounding = 2 * np.sqrt(3 * 4096) * 2.0**-24 * np.pi / (np.pi - 1)
     assert abs(r_fc7 - r["fc7"]) <= 1 - min(r_fc7, r["fc7"]) + rounding and r_fc7 >= FAST_PATH_MIN_R
-    assert net.fast_plan == fast_path("cpu")  # the one rule of encoding.hardware, asked once
+    assert net.fast_plan == fast_path("cpu")  # the one rule of encoding.base.hardware, asked once
     if net.fast_plan.reduced:
         assert not torch.equal(fast["conv5"], exact["conv5"])  # a lower-precision path really ran
 
@@ -234,6 +236,11 @@ def test_weights_that_do_not_fit_are_refused(tmp_path, plain_alexnet_model, plai
 
 def test_imagenet_weights_come_from_the_hub_cache(tmp_path, monkeypatch, images, plain_alexnet_model):
     monkeypatch.setenv("TORCH_HOME", str(tmp_path))
+
+    def offline(url, dst, *args, **kwargs):  # no download on any machine: the first use finds no network
+        raise urllib.error.URLError("offline for this test")
+
+    monkeypatch.setattr(torch.hub, "download_url_to_file", offline)
     with pytest.raises(InputError, match="not in the torch hub cache.*state_dict") as err:
         load_convnet("alexnet", weights="imagenet")
     cached = tmp_path / "hub" / "checkpoints" / torchvision.models.AlexNet_Weights.IMAGENET1K_V1.url.rsplit("/", 1)[1]

@@ -10,12 +10,12 @@ import numpy as np
 import pytest
 
 from p2v.cli import main
-from p2v.distributed import default_voxel_batch, fit_spaces
-from encoding.errors import InputError
-from encoding.model import fit_candidate_spaces
-from p2v.pipeline import fit_study
+from p2v.fit.distributed import default_voxel_batch, fit_spaces
+from encoding.base.errors import InputError
+from encoding.model.best_space import fit_candidate_spaces
+from p2v.fit.pipeline import fit_study
 from encoding.study import load_study
-from encoding.tsv import read_tsv
+from encoding.base.tsv import read_tsv
 
 SPACES = ["conv5", "fc6", "fc7", "gabor", "categories"]
 
@@ -73,7 +73,7 @@ def test_dask_fit_directory_equals_single_process(tiny_job, client, tmp_path):
 def test_ragged_voxel_batches_choose_the_alphas_of_one_process(tiny_job, client, per_voxel):
     """17-voxel batches (the last one short): a shared alpha still comes from every voxel's scores."""
     study = load_study(tiny_job.study)
-    from encoding.reliability import p_snr
+    from encoding.reliability.measures import p_snr
 
     fitted = np.flatnonzero(p_snr(np.asarray(study.responses_train)) < 1e-3)
     assert len(fitted) % 17 and len(fitted) > 5 * 17

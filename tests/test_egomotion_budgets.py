@@ -2,10 +2,10 @@
 import numpy as np
 import pytest
 
-import features.egomotion.evaluate as evaluate
+import features.egomotion.digits_evaluate as evaluate
 from features.egomotion.budgets import FIT_EXPONENT, finetune_iterations, get_budget, get_protocol
-from features.egomotion.evaluate import Training, finetune_digits
-from features.egomotion.mnist import sklearn_digits
+from features.egomotion.digits_evaluate import Training, finetune_digits
+from features.egomotion.digits_data import sklearn_digits
 from features.egomotion.networks import digit_bcnn
 
 

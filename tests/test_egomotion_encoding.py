@@ -18,9 +18,9 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from encoding.errors import InputError
+from encoding.base.errors import InputError
 from p2v.cli import main as p2v
-from encoding.report import load_fit
+from encoding.fit import load_fit
 from features.caffenet import CaffeNet, caffenet_trunk
 from features.store import open_store
 from features.weights import file_sha256, imagenet_file, read_sidecar

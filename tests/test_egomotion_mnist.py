@@ -5,9 +5,9 @@ import struct
 import numpy as np
 import pytest
 
-from encoding.errors import InputError
-from features.egomotion.evaluate import balanced_order
-from features.egomotion.mnist import allowed_budgets, load_digit_data, load_mnist_idx, read_idx, sklearn_digits
+from encoding.base.errors import InputError
+from features.egomotion.digits_evaluate import balanced_order
+from features.egomotion.digits_data import allowed_budgets, load_digit_data, load_mnist_idx, read_idx, sklearn_digits
 
 
 def _idx_bytes(array: np.ndarray) -> bytes:

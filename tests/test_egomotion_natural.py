@@ -7,7 +7,7 @@ def test_ridge_probe_matches_scikit_learn():
     from sklearn.linear_model import RidgeClassifier
     from sklearn.metrics import balanced_accuracy_score
 
-    from features.egomotion.evaluate_natural import balanced_accuracy, ridge_classifier
+    from features.egomotion.natural_evaluate import balanced_accuracy, ridge_classifier
 
     rng = np.random.default_rng(2)
     x = rng.normal(size=(40, 300))

@@ -4,7 +4,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from encoding.errors import InputError
+from encoding.base.errors import InputError
 from features.caffenet import CaffeNet
 from features.egomotion.networks import digit_siamese, finetune_classifier, natural_siamese
 from features.egomotion.notation import LayerDefaults, OutputHeads, build_network, output_shape, parse_notation

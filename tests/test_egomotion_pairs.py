@@ -6,10 +6,10 @@ import pytest
 import torch
 from scipy import ndimage
 
-from features.egomotion.camera import (
+from features.egomotion.natural_pairs import (
     CameraMotion, CameraRanges, footprint_radius, make_camera_pairs, sample_camera_pairs, uniform_bin, view_grid,
 )
-from features.egomotion.pairs import (
+from features.egomotion.digits_pairs import (
     DigitMotion, is_close, make_digit_pairs, rotation_bin, sample_digit_pairs, translation_class, warp,
 )
 

@@ -15,7 +15,7 @@ import pytest
 import torch
 
 from p2v.cli import main
-from encoding.errors import InputError
+from encoding.base.errors import InputError
 from encoding.study import Categories, Study, load_study, save_study
 from features.convnet import load_convnet
 from features.extract import ConvNetSource, compute_features, extract_arrays, extract_images, extract_study

@@ -13,11 +13,12 @@ import pytest
 matplotlib.use("Agg")
 import matplotlib.image as mpimg  # noqa: E402
 
-from encoding.figures import plot_accuracy_map, plot_layer_map, roi_outlines  # noqa: E402
-from encoding.flatmap import NOT_FITTED_GREY, flatmap_data, layer_alpha, layer_palette  # noqa: E402
-from encoding.report import load_fit  # noqa: E402
+from encoding.viz.flatmaps import plot_accuracy_map, plot_layer_map, roi_outlines  # noqa: E402
+from encoding.viz.colours import NOT_FITTED_GREY, layer_alpha, layer_palette
+from encoding.viz.flatmap_data import flatmap_data  # noqa: E402
+from encoding.fit import load_fit  # noqa: E402
 from encoding.study import Study, save_study  # noqa: E402
-from p2v.figures import write_figures  # noqa: E402
+from encoding.viz.fit_figures import write_figures  # noqa: E402
 
 from encoding import stats  # noqa: E402
 from fake_fit import write_fake_fit  # noqa: E402

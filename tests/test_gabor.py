@@ -9,7 +9,7 @@ import skimage.data
 import torch
 from PIL import Image
 
-from encoding.errors import InputError
+from encoding.base.errors import InputError
 from features.gabor import PRESETS, GaborPyramid, GaborPyramidParams
 from features.luminance import cie_lightness, resize_like_pil
 

@@ -1,4 +1,4 @@
-"""encoding.hardware: one rule for every fast path, devices that are not there, and `p2v info`."""
+"""encoding.base.hardware: one rule for every fast path, devices that are not there, and `p2v info`."""
 from __future__ import annotations
 
 import json
@@ -10,10 +10,10 @@ from dataclasses import replace
 import pytest
 import torch
 
-from encoding import hardware
+from encoding.base import hardware
 from p2v.cli import main
-from encoding.errors import InputError
-from encoding.hardware import DeviceCapabilities, FastPath, fast_path, gabor_fast_path, resolve_device
+from encoding.base.errors import InputError
+from encoding.base.hardware import DeviceCapabilities, FastPath, fast_path, gabor_fast_path, resolve_device
 
 AVX2 = DeviceCapabilities("cpu", "AMD EPYC", "AVX2", native_bf16=False, native_fp16=False, channels_last=True,
                           threads=2, flags=("avx2", "fma"))

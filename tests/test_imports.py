@@ -6,7 +6,7 @@ import sys
 
 
 def test_cli_and_study_modules_do_not_import_torch():
-    code = ("import sys, encoding, p2v.cli, encoding.study, encoding.tsv, encoding.errors; "
+    code = ("import sys, encoding, p2v.cli, encoding.study, encoding.base.tsv, encoding.base.errors; "
             "print('torch' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "False"

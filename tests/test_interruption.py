@@ -10,7 +10,7 @@ import textwrap
 import numpy as np
 import pytest
 
-from encoding.tsv import read_tsv
+from encoding.base.tsv import read_tsv
 
 P2V = [sys.executable, "-m", "p2v.cli"]
 
@@ -19,7 +19,7 @@ P2V = [sys.executable, "-m", "p2v.cli"]
 PAUSED_FIT = textwrap.dedent(
     """
     import os, sys, time
-    import encoding.atomic, p2v.pipeline
+    import encoding.base.atomic, p2v.fit.pipeline
     from p2v.cli import main
 
     where = sys.argv[1]
@@ -29,13 +29,13 @@ PAUSED_FIT = textwrap.dedent(
         time.sleep(120)  # killed here
 
     if where == "inside":  # voxels.tsv is written, fit.json not yet
-        write_tsv = p2v.pipeline.write_tsv
+        write_tsv = p2v.fit.pipeline.write_tsv
 
         def write_then_pause(path, table):
             write_tsv(path, table)
             pause(path)
 
-        p2v.pipeline.write_tsv = write_then_pause
+        p2v.fit.pipeline.write_tsv = write_then_pause
     else:  # every file is written; the rename that publishes them has not run
         replace = os.replace
 
@@ -43,7 +43,7 @@ PAUSED_FIT = textwrap.dedent(
             pause(dst)
             replace(src, dst)
 
-        encoding.atomic.os.replace = pause_then_replace
+        encoding.base.atomic.os.replace = pause_then_replace
     sys.exit(main(sys.argv[2:]))
     """
 )

@@ -58,6 +58,9 @@ def imported_modules(module: str, source: str, is_package: bool = False) -> list
             else:
                 target = node.module
             found.append((node.lineno, target))
+        elif is_package and isinstance(node, ast.Assign) and any(getattr(t, "id", None) == "_LAZY" for t in node.targets):
+            # a package's lazy exports (name -> its module), imported on first use: imports all the same
+            found += [(node.lineno, f"{module}.{v.value}") for v in node.value.values]
     return [(line, m) for line, m in found if m.split(".")[0] in PACKAGES]
 
 
@@ -81,7 +84,7 @@ def test_every_import_points_down():
 
 @pytest.mark.parametrize("module, source", [
     # a lazy upward import inside a function, as encoding/pipeline.py had before the move
-    ("encoding.report", "def f():\n    from features.store import open_store\n"),
+    ("encoding.report.roi_table", "def f():\n    from features.store import open_store\n"),
     # the application, imported by a library
     ("encoding.ridge.estimator", "import p2v.pipeline\n"),
     ("features.egomotion.natural", "def f():\n    import synthetic_fmri.generator\n"),
@@ -99,7 +102,7 @@ def test_the_check_allows_downward_and_own_imports():
 
 
 def test_no_library_imports_the_application():
-    assert len(violations("encoding.figures", "def f():\n    from p2v.figures import write_figures\n")) == 1
+    assert len(violations("encoding.viz.flatmaps", "def f():\n    from p2v.figures import write_figures\n")) == 1
     assert len(violations("features.store", "import p2v.cli\n")) == 1
 
 
@@ -159,11 +162,18 @@ def test_no_import_circle():
 def test_the_cycle_check_catches_an_added_circle():
     sources = our_sources()
     assert find_cycle(import_graph(sources)) is None
-    # the circle the flatmap pieces had before encoding/flatmap.py: brain <- figures' colours, figures -> brain
-    source, is_package = sources["encoding.flatmap"]
-    sources["encoding.flatmap"] = (source + "\ndef f():\n    from .brain import write_brain_figures\n", is_package)
+    # the circle the flatmap pieces had before the colours had a module of their own: the volume views use the
+    # colours, and the colours would import the volume views
+    source, is_package = sources["encoding.viz.colours"]
+    sources["encoding.viz.colours"] = (source + "\ndef f():\n    from .volume_views import write_brain_figures\n",
+                                       is_package)
     cycle = find_cycle(import_graph(sources))
-    assert cycle is not None and {"encoding.flatmap", "encoding.brain"} <= set(cycle)
+    assert cycle is not None and {"encoding.viz.colours", "encoding.viz.volume_views"} <= set(cycle)
+
+
+def test_a_lazy_export_counts_as_an_import():
+    source = '_LAZY = {"load_convnet": "convnet"}\n'
+    assert imported_modules("features", source, is_package=True) == [(1, "features.convnet")]
 
 
 def test_the_cycle_check_sees_a_package_import_of_a_module():

@@ -7,11 +7,11 @@ import nibabel as nib
 import numpy as np
 import pytest
 
-from encoding.errors import InputError
-from encoding.importing import import_study, lightbox_xy
-from encoding.nifti import read_volume, write_volume
+from encoding.base.errors import InputError
+from encoding.io.volume import import_study, lightbox_xy
+from encoding.io.nifti import read_volume, write_volume
 from encoding.study import load_study
-from encoding.tsv import write_tsv
+from encoding.base.tsv import write_tsv
 
 SHAPE = (6, 5, 4)
 AFFINE = np.array([[2.0, 0, 0, -10], [0, 2.0, 0, -20], [0, 0, 2.5, 5], [0, 0, 0, 1]])
@@ -22,7 +22,7 @@ def _save(path: Path, data: np.ndarray, affine: np.ndarray = AFFINE) -> Path:
     return path
 
 
-def _order(path: Path, images: np.ndarray) -> Path:
+def write_order(path: Path, images: np.ndarray) -> Path:
     write_tsv(path, {"image": images})
     return path
 
@@ -46,8 +46,8 @@ def inputs(tmp_path):
     paths = dict(
         betas_train=[_save(d / "train.nii.gz", betas_train)],
         betas_test=test_files,
-        order_train=_order(d / "order_train.tsv", order_train),
-        order_test=_order(d / "order_test.tsv", order_test),
+        order_train=write_order(d / "order_train.tsv", order_train),
+        order_test=write_order(d / "order_test.tsv", order_test),
         stimuli_train=d / "stim_train.npy",
         stimuli_test=d / "stim_test.npy",
         roi_masks=[f"V1={_save(d / 'v1.nii.gz', v1)}", f"FFA={_save(d / 'ffa.nii.gz', ffa)}"],
@@ -181,12 +181,12 @@ def test_categories_table_becomes_the_studys_labels(inputs, tmp_path):
 
 
 def test_a_categories_table_missing_an_image_is_refused_before_any_beta(inputs, tmp_path, monkeypatch):
-    import encoding.importing
+    import encoding.io.volume
 
     paths, truth = inputs
     write_tsv(tmp_path / "cats.tsv", {"split": ["train"] * 4 + ["test"] * 3, "index": [0, 1, 2, 3, 0, 1, 2],
                                       "face": [1, 0, 0, 1, 0, 1, 1]})
-    monkeypatch.setattr(encoding.importing, "gather_responses", lambda *a, **k: pytest.fail("read a beta"))
+    monkeypatch.setattr(encoding.io.volume, "gather_responses", lambda *a, **k: pytest.fail("read a beta"))
     with pytest.raises(InputError, match=r"cats\.tsv: split train must list each index 0..4 once"):
         import_study(**paths, out=tmp_path / "S", categories=tmp_path / "cats.tsv")
     assert not (tmp_path / "S").exists()
@@ -194,7 +194,7 @@ def test_a_categories_table_missing_an_image_is_refused_before_any_beta(inputs, 
 
 def test_order_length_must_match_volumes(inputs, tmp_path):
     paths, truth = inputs
-    _order(paths["order_test"], truth["order_test"][:-1])
+    write_order(paths["order_test"], truth["order_test"][:-1])
     with pytest.raises(InputError, match=r"order_test\.tsv: has 8 presentation rows but the 9 test beta files hold 9"):
         import_study(**paths, out=tmp_path / "S")
 
@@ -203,10 +203,10 @@ def test_unequal_repeats_and_stimulus_count(inputs, tmp_path):
     paths, truth = inputs
     order = truth["order_train"].copy()
     order[np.flatnonzero(order == 0)[0]] = 1  # image 1 shown 3x, image 0 once
-    _order(paths["order_train"], order)
+    write_order(paths["order_train"], order)
     with pytest.raises(InputError, match=r"order_train\.tsv: every image must be shown equally often"):
         import_study(**paths, out=tmp_path / "S")
-    _order(paths["order_train"], truth["order_train"])
+    write_order(paths["order_train"], truth["order_train"])
     np.save(paths["stimuli_train"], np.zeros((6, 8, 8, 3), np.uint8))  # one image never shown
     with pytest.raises(InputError, match=r"order_train\.tsv: the stimuli hold 6 images but 1 are never shown"):
         import_study(**paths, out=tmp_path / "S")
@@ -252,7 +252,7 @@ def test_cli_import_one_line_error(inputs, tmp_path, capsys):
     from p2v.cli import main
 
     paths, truth = inputs
-    _order(paths["order_test"], truth["order_test"][:-2])
+    write_order(paths["order_test"], truth["order_test"][:-2])
     argv = ["import", "--betas-train", *map(str, paths["betas_train"]), "--betas-test", *map(str, paths["betas_test"]),
             "--order-train", str(paths["order_train"]), "--order-test", str(paths["order_test"]),
             "--stimuli-train", str(paths["stimuli_train"]), "--stimuli-test", str(paths["stimuli_test"]),

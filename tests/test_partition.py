@@ -1,10 +1,10 @@
-"""encoding.partition: the product measure and the set-theoretic partition against their definitions."""
+"""encoding.model.partition: the product measure and the set-theoretic partition against their definitions."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from encoding.partition import product_partition, r2, set_partition, split_r2
+from encoding.model.partition import product_partition, r2, set_partition, split_r2
 
 # float64 sums of <= 200 terms of size <= 10: rounding below 1e-12
 TOL = 1e-12
@@ -59,7 +59,7 @@ def test_set_partition_two_spaces_and_negative_estimates_kept():
 
 def test_redundant_spaces_product_halves_what_set_calls_shared():
     """Two spaces that predict the same thing: the set partition calls it all shared, the product measure
-    gives each half (the relationship documented in encoding.partition)."""
+    gives each half (the relationship documented in encoding.model.partition)."""
     rng = np.random.default_rng(2)
     h = rng.standard_normal((150, 4))
     y = h + rng.standard_normal((150, 4))

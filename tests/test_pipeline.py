@@ -9,7 +9,7 @@ import pytest
 import scipy.stats
 
 from p2v.cli import main
-from encoding.tsv import read_tsv
+from encoding.base.tsv import read_tsv
 
 LAYERS = ["conv1", "conv2", "conv3", "conv4", "conv5", "fc6", "fc7"]
 ROIS = ["V1", "V2", "V3", "V4", "LO", "OFA", "FFA", "EBA", "PPA"]
@@ -146,8 +146,8 @@ def test_spaces_restricts_candidates(tiny_job, tmp_path):
 def test_p_snr_from_chooses_the_presentations(tiny_job, tmp_path, capsys):
     """The default selects on the training presentations only (the seed's); the choices that also select on the
     test presentations say so, printed and in fit.json; SNR comes from the same presentations as p_SNR."""
-    from encoding import p_snr_sources as rel
-    from encoding.reliability import snr
+    from encoding.reliability import p_snr_sources as rel
+    from encoding.reliability.measures import snr
     from encoding.study import load_study
 
     study = load_study(tiny_job.study)
@@ -212,7 +212,7 @@ def test_a_fit_leaves_no_process_wide_state(tiny_job, tmp_path):
     """numpy's global RNG and torch's thread count are the caller's after a fit (two fits may share a process)."""
     import torch
 
-    from p2v.pipeline import fit_study
+    from p2v.fit.pipeline import fit_study
 
     np.random.seed(1234)
     state = np.random.get_state()
@@ -245,7 +245,7 @@ def tiny_jobs(tiny_job, tmp_path_factory):
 def test_roi_table_shape_at_tiny(tiny_jobs):
     """Table 9.1's shape from the tiny preset, through the report's own bootstrap table, at three seeds.
 
-    ConvNet minus Baseline % explained variance, in bootstrap sds of the difference (encoding.seed_comparison.
+    ConvNet minus Baseline % explained variance, in bootstrap sds of the difference (encoding.report.seed_comparison.
     table_shape): ahead by more than AHEAD_SD in each of V4, LO and OFA at every seed; in the other six ROIs
     equal within sampling error: if the two models are equal there, each z is at most standard normal (the
     quadrature sd overstates the paired one), so the 18 z's squared sum below chi2(18)'s 0.999 quantile (42.3).
@@ -254,8 +254,8 @@ def test_roi_table_shape_at_tiny(tiny_jobs):
     """
     import dataclasses
 
-    from encoding.report import roi_table
-    from encoding.seed_comparison import AHEAD_ROIS, AHEAD_SD, table_shape
+    from encoding.report.roi_table import roi_table
+    from encoding.report.seed_comparison import AHEAD_ROIS, AHEAD_SD, table_shape
 
     others = [r for r in ROIS if r not in AHEAD_ROIS]
     squares = []

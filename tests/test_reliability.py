@@ -1,4 +1,4 @@
-"""encoding.reliability against scipy, closed forms and simulated ground truth."""
+"""encoding.reliability.measures against scipy, closed forms and simulated ground truth."""
 from __future__ import annotations
 
 import itertools
@@ -10,9 +10,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from encoding import p_snr_sources as sources
-from encoding import reliability as rel
-from encoding.errors import InputError
+from encoding.reliability import p_snr_sources as sources
+from encoding.reliability import measures as rel
+from encoding.base.errors import InputError
 
 
 def simulate(snr_levels, n_per_level, n_images, n_repeats, seed):

@@ -8,9 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from encoding.errors import InputError
-from encoding.report import roi_table, write_report
-from encoding.tsv import write_tsv
+from encoding.base.errors import InputError
+from encoding.report.roi_table import roi_table
+from encoding.report.write import write_report
+from encoding.base.tsv import write_tsv
 
 from encoding import stats  # noqa: E402
 
@@ -212,7 +213,7 @@ def test_bad_input(tmp_path):
 
 
 def test_demo_prints_the_seed_table_beside_ours(tmp_path):
-    from encoding.seed_comparison import SEED_ROIS, SEED_TABLE_9_1, seed_comparison
+    from encoding.report.seed_comparison import SEED_ROIS, SEED_TABLE_9_1, seed_comparison
 
     rng = np.random.default_rng(6)
     fits = [write_fit(tmp_path / "c", fake_fit_table(rng)), write_fit(tmp_path / "b", fake_fit_table(rng))]
@@ -237,14 +238,14 @@ def test_demo_prints_the_seed_table_beside_ours(tmp_path):
                 within += 1 / 1.5 <= ours[f, table.rois.index(roi)] / seed_mean <= 1.5
     last = text.strip().splitlines()[-1]
     assert last.startswith(f"Magnitudes: {within} of 36 cells within a factor 1.5"), last
-    from encoding.seed_comparison import AHEAD_SD
+    from encoding.report.seed_comparison import AHEAD_SD
 
     assert "calibrated to Table 9.1 at seed 0" in last and f"ahead by > {AHEAD_SD:g} sds" in last, last
 
 
 def test_table_shape_reads_the_seed_as_printed():
     """The shape check on the seed's own Table 9.1 and on tables that lack the shape."""
-    from encoding.seed_comparison import SEED_ROIS, seed_shape, table_shape
+    from encoding.report.seed_comparison import SEED_ROIS, seed_shape, table_shape
 
     seed = seed_shape()
     # V4: (4.7 - 3.5) / hypot(0.3, 0.2); LO (10.8 - 8.4) / hypot(0.8, 0.6) = 2.4; OFA 3.6 / hypot(2.0, 1.3)

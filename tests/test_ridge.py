@@ -10,7 +10,8 @@ from sklearn.linear_model import Ridge
 from sklearn.model_selection import KFold
 
 from encoding import RidgeCV
-from encoding.ridge import default_alphas, kfold_splits, zscore_kernel
+from encoding.ridge import default_alphas, kfold_splits
+from encoding.ridge.kernels import zscore_kernel
 
 U64 = 2.0 ** -53
 UNIT = {np.float64: U64, np.float32: 2.0 ** -24}  # unit roundoff

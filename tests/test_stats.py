@@ -11,7 +11,7 @@ from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 from encoding import stats
-from encoding.errors import InputError
+from encoding.base.errors import InputError
 
 ULP = 2.0 ** -52  # float64 spacing at 1 (2 u)
 # scipy's special functions (Boost's ibeta, students_t and their inverses) are documented to a few hundred

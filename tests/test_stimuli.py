@@ -4,12 +4,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from features.photos import Photo, _pyramid, load_library
+from features.photos import Photo, block_mean_pyramid, load_library
 from features.stimuli import (
     CATEGORY_NAMES,
     TUNING_SEED_OFFSET,
     StimulusSet,
-    _jitter,
+    colour_jitter,
     compose,
     generate_stimuli,
     iter_stimuli,
@@ -56,7 +56,7 @@ def test_resample_is_bilinear_on_the_right_pyramid_level(flip):
 
     rng = np.random.default_rng(0)
     planes = rng.integers(0, 256, (3, 90, 120), dtype=np.uint8)
-    photo = Photo("random", _pyramid(planes), ())
+    photo = Photo("random", block_mean_pyramid(planes), ())
     for top, left, height, width, out_h, out_w in [(10.0, 7.5, 40.0, 60.0, 50, 70), (4.0, 6.0, 80.0, 100.0, 30, 36)]:
         got = resample(photo, top, left, height, width, out_h, out_w, flip)
         # the level that shrinks by less than 2x; its pixel k is centred at (k + 0.5) * 2**level
@@ -78,7 +78,7 @@ def test_resample_is_bilinear_on_the_right_pyramid_level(flip):
 def test_colour_jitter_matches_its_definition():
     rng = np.random.default_rng(1)
     planes = rng.uniform(0, 255, (3, 16, 20)).astype(np.float32)
-    got = _jitter(planes, np.random.default_rng(7))
+    got = colour_jitter(planes, np.random.default_rng(7))
     draw = np.random.default_rng(7)
     gain, contrast, saturation = draw.uniform(0.8, 1.2), draw.uniform(0.8, 1.2), draw.uniform(0.7, 1.3)
     balance = draw.uniform(0.92, 1.08, size=3)
@@ -102,7 +102,7 @@ def test_colour_jitter_matches_its_definition():
     # float32 both: one product of the matrix's row sum (cast, product, + offset) against three products and
     # sums (as above): (2 x 528 + 638) u + (2 x 528 + 3 x 638) u
     np.testing.assert_allclose(
-        _jitter(gray_plane, np.random.default_rng(7)), _jitter(as_rgb, np.random.default_rng(7)), rtol=0,
+        colour_jitter(gray_plane, np.random.default_rng(7)), colour_jitter(as_rgb, np.random.default_rng(7)), rtol=0,
         atol=(4 * 528 + 4 * 638) * u,
     )
 

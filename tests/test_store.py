@@ -7,7 +7,7 @@ import shutil
 import numpy as np
 import pytest
 
-from encoding.errors import InputError
+from encoding.base.errors import InputError
 from features.store import (
     FINGERPRINT_FIELDS,
     FeatureStore,

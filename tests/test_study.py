@@ -6,7 +6,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from encoding.errors import InputError
+from encoding.base.errors import InputError
 from encoding.study import Categories, Study, load_study, save_study
 
 

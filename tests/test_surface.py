@@ -12,15 +12,16 @@ import pytest
 matplotlib.use("Agg")
 from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
 
-from encoding.errors import InputError  # noqa: E402
-from encoding.gifti import map_paths, read_gifti, read_surface_map, write_surface_map  # noqa: E402
+from encoding.base.errors import InputError  # noqa: E402
+from encoding.io.gifti import map_paths, read_gifti, read_surface_map, write_surface_map  # noqa: E402
 from encoding.study import Categories, load_study, save_study  # noqa: E402
 
 nilearn = pytest.importorskip("nilearn")
 
-from encoding import cortex  # noqa: E402
-from encoding.flatmap import NOT_FITTED_GREY, flatmap_data, layer_palette  # noqa: E402
-from encoding.report import load_fit  # noqa: E402
+from encoding.viz import cortex_views as cortex  # noqa: E402
+from encoding.viz.colours import NOT_FITTED_GREY, layer_palette
+from encoding.viz.flatmap_data import flatmap_data  # noqa: E402
+from encoding.fit import load_fit  # noqa: E402
 from encoding.surface import HEMI_GAP, flat_offsets, load_mesh  # noqa: E402
 from matplotlib.path import Path  # noqa: E402
 from synthetic_fmri.generator import PRESETS, simulate_study  # noqa: E402
@@ -286,7 +287,7 @@ def test_flat_cortex_puts_each_layer_colour_at_its_vertices(surface_study, mesh)
 
 
 def test_figures_job_on_a_surface_study(surface_study, tmp_path):
-    from p2v.figures import write_figures
+    from encoding.viz.fit_figures import write_figures
 
     paths = write_figures(surface_study["fit"], tmp_path / "FIG")
     summary = json.loads((paths.out / "figures.json").read_text())
@@ -305,7 +306,7 @@ def test_figures_job_on_a_surface_study(surface_study, tmp_path):
 
 
 def test_without_nilearn_the_cortex_skip_is_one_line(surface_study, tmp_path, no_nilearn, capsys):
-    from p2v.figures import write_figures
+    from encoding.viz.fit_figures import write_figures
 
     paths = write_figures(surface_study["fit"], tmp_path / "FIG")
     lines = [line for line in capsys.readouterr().out.splitlines() if "skipped" in line]
@@ -375,8 +376,8 @@ def native_study(tmp_path_factory):
 
 
 def test_figures_on_a_native_mesh_put_each_layer_colour_at_its_flat_position(native_study, tmp_path):
-    from encoding.native_mesh import load_native_mesh
-    from p2v.figures import write_figures
+    from encoding.io.native_mesh import load_native_mesh
+    from encoding.viz.fit_figures import write_figures
 
     paths = write_figures(native_study["fit"], tmp_path / "FIG")
     record = json.loads((paths.out / "figures.json").read_text())["cortex"]
@@ -417,7 +418,7 @@ def test_figures_on_a_native_mesh_put_each_layer_colour_at_its_flat_position(nat
 
 
 def test_a_native_mesh_without_a_flat_surface_gets_its_inflated_views_and_one_line(tmp_path, capsys):
-    from p2v.figures import write_figures
+    from encoding.viz.fit_figures import write_figures
 
     native = _native_study(tmp_path, flat=False)
     capsys.readouterr()
@@ -433,7 +434,7 @@ def test_a_native_mesh_without_a_flat_surface_gets_its_inflated_views_and_one_li
 
 def test_a_native_mesh_without_nilearn_draws_the_flatmap_and_skips_the_inflated_views(native_study, tmp_path,
                                                                                       no_nilearn, capsys):
-    from p2v.figures import write_figures
+    from encoding.viz.fit_figures import write_figures
 
     paths = write_figures(native_study["fit"], tmp_path / "FIG")
     lines = [line for line in capsys.readouterr().out.splitlines() if "skipped" in line]
@@ -442,7 +443,7 @@ def test_a_native_mesh_without_nilearn_draws_the_flatmap_and_skips_the_inflated_
 
 
 def test_the_sulcal_proxy_has_the_sign_of_freesurfers_sulcal_depth(mesh):
-    from encoding.native_mesh import sulcal_proxy
+    from encoding.io.native_mesh import sulcal_proxy
 
     for h in ("left", "right"):
         proxy = sulcal_proxy(mesh[h].midthickness, mesh[h].faces)

@@ -9,12 +9,12 @@ import nibabel as nib
 import numpy as np
 import pytest
 
-import encoding.surface_import
-from encoding.errors import InputError
-from encoding.native_mesh import load_native_mesh
+import encoding.io.surface
+from encoding.base.errors import InputError
+from encoding.io.native_mesh import load_native_mesh
 from encoding.study import load_study
 from encoding.surface import HEMI_GAP
-from encoding.tsv import write_tsv
+from encoding.base.tsv import write_tsv
 from native_handover import native_argv, native_handover, patch_faces, write_gifti_surface, write_patch
 from p2v.cli import main
 
@@ -155,7 +155,7 @@ def assert_refused_before_betas(words, root, expect, monkeypatch, capsys):
     def no_betas(*args, **kwargs):
         raise AssertionError("a beta was read before the inputs were checked")
 
-    monkeypatch.setattr(encoding.surface_import, "read_betas", no_betas)
+    monkeypatch.setattr(encoding.io.surface, "read_betas", no_betas)
     before = sorted(p.name for p in root.iterdir())
     assert main(words) == 2
     err = capsys.readouterr().err.strip()
@@ -169,9 +169,9 @@ def test_a_gifti_of_one_2d_array_and_one_of_arrays_per_presentation_read_alike(t
     nib.save(nib.gifti.GiftiImage(darrays=[nib.gifti.GiftiDataArray(data, datatype="NIFTI_TYPE_FLOAT32")]), one)
     many = write_gifti_betas(tmp_path / "rh.many.func.gii", data)
     for path, hemi in ((one, "left"), (many, "right")):
-        source = encoding.surface_import.beta_source(path)
+        source = encoding.io.surface.beta_source(path)
         assert (source.hemi, source.n_vertices, source.n_presentations) == (hemi, 50, 4)
-        np.testing.assert_array_equal(encoding.surface_import.read_betas(source), data)
+        np.testing.assert_array_equal(encoding.io.surface.read_betas(source), data)
 
 
 # ---------------------------------------------------------------- a native mesh (tests/native_handover.py)
@@ -328,7 +328,7 @@ def test_a_native_mesh_without_a_flat_surface_places_vertices_on_the_inflated_si
     ("sub-01_hemi-R_white.surf.gii", "right", "white"), ("lh.full.flat.patch.3d", "left", "flat"),
 ])
 def test_a_mesh_files_hemisphere_and_kind_come_from_its_name(tmp_path, name, hemi, kind):
-    from encoding.native_mesh import mesh_file
+    from encoding.io.native_mesh import mesh_file
 
     (tmp_path / name).write_bytes(b"")
     file = mesh_file(tmp_path / name)

@@ -14,12 +14,12 @@ import numpy as np
 import pytest
 
 from p2v.cli import main
-from encoding.errors import InputError
-from p2v.pipeline import fit_study
+from encoding.base.errors import InputError
+from p2v.fit.pipeline import fit_study
 from encoding.study import load_study, save_study
 from p2v.plan import load_plan, plan_units, unit_fingerprint
 from p2v.sweep import run_sweep
-from encoding.tsv import read_tsv
+from encoding.base.tsv import read_tsv
 
 PLAN = """
 out = "sweep"

@@ -13,9 +13,9 @@ import torch
 from sklearn.linear_model import Ridge
 from sklearn.preprocessing import StandardScaler
 
-from encoding.errors import InputError
+from encoding.base.errors import InputError
 from encoding.study import Categories, Study, save_study
-from encoding.extremes import Extremes, update_extremes
+from encoding.model.extremes import Extremes, update_extremes
 from p2v.tuning import run_tuning
 from features.collections import NpyCollection
 
@@ -46,7 +46,7 @@ def fitted(tmp_path_factory):
     from features.extract import ConvNetSource, extract_images, extract_study
     from features.stimuli import generate_stimuli
 
-    from p2v.pipeline import fit_study
+    from p2v.fit.pipeline import fit_study
 
     root = tmp_path_factory.mktemp("tuning")
     n_train, n_test = 160, 40

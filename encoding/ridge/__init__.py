@@ -62,13 +62,9 @@ cross kernels), :mod:`.bases` (spectral bases of the folds, primal or dual),
 from __future__ import annotations
 
 from .banded import BandedRidgeCV, dirichlet_candidates
-from .bases import SOLVERS, FittedBases, SpectralBasis, dual_bases, fitted_bases, kfold_splits, primal_bases, resolve_solver
-from .estimator import NotFittedError, RidgeCV, column_means, intercept, new_data_factor, predict_batched
-from .kernels import ZScoredFeatures, ZScoredKernel, compute_dtype, cross_kernel, zscore_features, zscore_kernel
-from .scores import (SCORINGS, AlphaChoice, AlphaComponents, CVScores, alpha_components, check_scoring, cv_scores,
-                     default_alphas, most_regularised, refit, select_alphas, tie_tolerance)
+from .bases import SOLVERS, kfold_splits
+from .estimator import NotFittedError, RidgeCV
+from .scores import SCORINGS, default_alphas
 
-__all__ = ["SCORINGS", "check_scoring", "most_regularised", "tie_tolerance", "SOLVERS", "NotFittedError", "AlphaChoice", "BandedRidgeCV", "dirichlet_candidates", "AlphaComponents", "CVScores", "FittedBases", "RidgeCV", "SpectralBasis",
-           "ZScoredFeatures", "ZScoredKernel", "alpha_components", "column_means", "compute_dtype", "cross_kernel",
-           "cv_scores", "default_alphas", "intercept", "new_data_factor", "predict_batched", "dual_bases", "fitted_bases", "kfold_splits", "primal_bases", "refit",
-           "resolve_solver", "select_alphas", "zscore_features", "zscore_kernel"]
+__all__ = ["BandedRidgeCV", "NotFittedError", "RidgeCV", "SCORINGS", "SOLVERS", "default_alphas", "dirichlet_candidates",
+           "kfold_splits"]

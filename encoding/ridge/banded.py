@@ -1,5 +1,7 @@
 """Banded ridge: one model over several feature spaces, a penalty per space and voxel chosen by CV.
 
+Over 450 lines: one estimator, its candidate weightings, per-fold scores and calibration, which share one fold loop.
+
 The joint model of spaces ``X_1 .. X_S`` predicts ``sum_i Z_i w_i`` with a
 ridge penalty ``lambda_i ||w_i||^2`` per space. In the dual form this is kernel
 ridge on the weighted kernel ``sum_i gamma_i K_i`` (``K_i = Z_i Z_i^T`` of
@@ -65,11 +67,12 @@ import torch
 from sklearn.base import BaseEstimator, MultiOutputMixin, RegressorMixin
 from sklearn.utils.validation import validate_data
 
-from ..stats import pearson_r
+from encoding.stats import pearson_r
+
 from .bases import dual_bases, kfold_splits
-from .estimator import NotFittedError, _check_2d, _check_alphas, _check_finite, column_means
-from .kernels import _to_torch, cross_kernel, zscore_kernel
-from .scores import _voxel_batches, check_scoring, cv_scores, most_regularised, refit, tie_tolerance
+from .estimator import NotFittedError, check_2d, check_alphas, check_finite, column_means
+from .kernels import to_torch, cross_kernel, zscore_kernel
+from .scores import voxel_batches, check_scoring, cv_scores, most_regularised, refit, tie_tolerance
 
 
 def dirichlet_candidates(n_iter: int, n_spaces: int, concentration=(0.1, 1.0), random_state=0) -> np.ndarray:
@@ -269,11 +272,11 @@ def _as_spaces(X, groups, names=None):
         missing = [k for k in keys if k not in X]
         if missing or (names is not None and len(X) != len(keys)):
             raise ValueError(f"X must hold the spaces {keys}, got {list(X)}")
-        return keys, [_check_2d(X[k], f"X[{k!r}]") for k in keys]
+        return keys, [check_2d(X[k], f"X[{k!r}]") for k in keys]
     if _is_space_collection(X):
-        arrays = [_check_2d(x, f"X[{i}]") for i, x in enumerate(X)]
+        arrays = [check_2d(x, f"X[{i}]") for i, x in enumerate(X)]
         return [f"space{i}" for i in range(len(arrays))] if names is None else list(names), arrays
-    X = _check_2d(X, "X")
+    X = check_2d(X, "X")
     if groups is None:
         return ["space0"] if names is None else list(names), [X]
     labels = np.asarray(groups)
@@ -385,7 +388,7 @@ class BandedRidgeCV(MultiOutputMixin, RegressorMixin, BaseEstimator):
         (n, p) array cut into spaces by ``groups``.
         """
         names, spaces = _as_spaces(X, self.groups)
-        Y = _check_2d(Y, "Y")
+        Y = check_2d(Y, "Y")
         n = spaces[0].shape[0]
         if any(s.shape[0] != n for s in spaces) or Y.shape[0] != n:
             raise ValueError(f"every space and Y must have the same number of rows, got "
@@ -396,7 +399,7 @@ class BandedRidgeCV(MultiOutputMixin, RegressorMixin, BaseEstimator):
             self.n_features_in_ = int(sum(s.shape[1] for s in spaces))
         else:
             validate_data(self, X, reset=True, skip_check_array=True)  # n_features_in_, feature_names_in_
-        alphas = _check_alphas(self.alphas)
+        alphas = check_alphas(self.alphas)
         scoring = check_scoring(self.scoring)
         candidates = check_candidates(self.n_iter, len(spaces), self.concentration, self.random_state)
         splits = kfold_splits(n, self.cv)
@@ -448,7 +451,7 @@ class BandedRidgeCV(MultiOutputMixin, RegressorMixin, BaseEstimator):
             if new.shape[1] != fit.shape[1]:
                 raise ValueError(f"X has {new.shape[1]} features, but {type(self).__name__} is expecting "
                                  f"{fit.shape[1]} features as input (space {name!r})")
-            _check_finite(new, self.chunk_size)
+            check_finite(new, self.chunk_size)
         if any(s.shape[0] != spaces[0].shape[0] for s in spaces):
             raise ValueError("every space of X must have the same number of rows")
         return spaces
@@ -468,8 +471,8 @@ class BandedRidgeCV(MultiOutputMixin, RegressorMixin, BaseEstimator):
                               progress=self.progress, bound=self.z_bound_)
             Kx -= torch.as_tensor(self.kernel_offsets_[i], device=device, dtype=dtype)[None, :]
             scale = np.exp(self.deltas_[i])
-            for batch in _voxel_batches(V, self.voxel_batch or 8192):
-                part = (Kx @ _to_torch(self.dual_coef_[:, batch], device, dtype)).cpu().numpy() * scale[batch]
+            for batch in voxel_batches(V, self.voxel_batch or 8192):
+                part = (Kx @ to_torch(self.dual_coef_[:, batch], device, dtype)).cpu().numpy() * scale[batch]
                 if split:
                     out[i][:, batch] = part
                 else:
@@ -481,7 +484,7 @@ class BandedRidgeCV(MultiOutputMixin, RegressorMixin, BaseEstimator):
     def score(self, X, y) -> np.ndarray:
         """Pearson r (V,) between ``predict(X)`` and ``y`` (n_new, V); 0 where a column is constant, as RidgeCV's."""
         pred = self.predict(X, split=True).sum(0)  # r ignores the intercept (see RidgeCV.score)
-        Y = _check_2d(y, "Y")
+        Y = check_2d(y, "Y")
         if Y.shape[0] != pred.shape[0]:
             raise ValueError(f"X and Y must have the same number of rows, got {pred.shape[0]} and {Y.shape[0]}")
         return np.nan_to_num(pearson_r(Y, pred), nan=0.0)

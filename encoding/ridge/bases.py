@@ -41,7 +41,7 @@ class SpectralBasis:
     test: np.ndarray | None = None
 
 
-def _centre(M: torch.Tensor, dim: int) -> torch.Tensor:
+def centre(M: torch.Tensor, dim: int) -> torch.Tensor:
     return M - M.mean(dim, keepdim=True)
 
 
@@ -115,9 +115,9 @@ def primal_bases(Xz: torch.Tensor, splits, dtype=None) -> list[SpectralBasis]:
 
     def basis(split):
         train, test = split
-        X_tr = _centre(X64[_rows(train, Xz.shape[0], Xz.device)], 0)
+        X_tr = centre(X64[_rows(train, Xz.shape[0], Xz.device)], 0)
         s, W = _eigh(X_tr.T @ X_tr)
-        expand = W if test is None else _centre(X64[_rows(test, 0, Xz.device)], 0) @ W
+        expand = W if test is None else centre(X64[_rows(test, 0, Xz.device)], 0) @ W
         return SpectralBasis(s.to(dtype), (X_tr @ W).T.to(dtype), expand.to(dtype), train, test)
 
     return _map_side_by_side(basis, list(splits), Xz.device)

@@ -9,10 +9,10 @@ from sklearn.exceptions import NotFittedError as _SklearnNotFittedError
 from sklearn.utils import check_array
 from sklearn.utils.validation import validate_data
 
-from ..stats import pearson_r
+from encoding.stats import pearson_r
 from .bases import fitted_bases, kfold_splits, resolve_solver
-from .kernels import _column_chunks, _to_torch, _zscored_columns, compute_dtype, cross_kernel, zscore_features
-from .scores import _voxel_batches, check_scoring, cv_scores, default_alphas, refit, select_alphas, tie_tolerance
+from .kernels import column_chunks, to_torch, zscored_columns, compute_dtype, cross_kernel, zscore_features
+from .scores import voxel_batches, check_scoring, cv_scores, default_alphas, refit, select_alphas, tie_tolerance
 
 
 class NotFittedError(_SklearnNotFittedError, RuntimeError):
@@ -24,7 +24,7 @@ class NotFittedError(_SklearnNotFittedError, RuntimeError):
     """
 
 
-def _check_2d(A, name: str):
+def check_2d(A, name: str):
     """``A`` as a 2-D numeric array, validated as scikit-learn does, memory maps untouched.
 
     Memory maps pass through as they are (no copy, no scan: they may be larger
@@ -52,20 +52,20 @@ def _check_2d(A, name: str):
     return A
 
 
-def _check_alphas(alphas) -> np.ndarray:
+def check_alphas(alphas) -> np.ndarray:
     a = default_alphas() if alphas is None else np.atleast_1d(np.asarray(alphas, dtype=np.float64))
     if a.ndim != 1 or a.size == 0 or not np.all(np.isfinite(a)) or np.any(a <= 0):
         raise ValueError(f"alphas must be a non-empty 1-D sequence of finite values > 0, got {alphas!r}")
     return a
 
 
-def _check_finite(X, chunk_size, name: str = "X") -> None:
+def check_finite(X, chunk_size, name: str = "X") -> None:
     """Raise if ``X`` has NaN or inf, reading ``chunk_size`` columns at a time.
 
     New data is clipped after z-scoring, which would turn an inf into a finite
     +-bound: the check comes first.
     """
-    for cols in _column_chunks(X.shape[1], chunk_size):
+    for cols in column_chunks(X.shape[1], chunk_size):
         if not np.isfinite(np.asarray(X[:, cols])).all():
             raise ValueError(f"{name} has non-finite values (NaN or inf) in columns {cols.start}..{cols.stop - 1}")
 
@@ -76,7 +76,7 @@ def column_means(Y, batch: int = 8192) -> np.ndarray:
     Each column's mean needs only that column, so any batching gives the same values.
     """
     out = np.empty(Y.shape[1])
-    for cols in _voxel_batches(Y.shape[1], batch):
+    for cols in voxel_batches(Y.shape[1], batch):
         block = np.asarray(Y[:, cols], dtype=np.float64)
         if not np.isfinite(block).all():
             raise ValueError("Y has non-finite values (NaN or inf; remove those voxels before fitting)")
@@ -109,8 +109,8 @@ def new_data_factor(X_new, solver: str, X_fit, mean, scale, bound: float, chunk_
 def predict_batched(left: torch.Tensor, weights: np.ndarray, voxel_batch: int, *, device, dtype) -> np.ndarray:
     """``left @ weights`` (n_new, V), ``voxel_batch`` columns of the weights at a time."""
     out = np.empty((left.shape[0], weights.shape[1]), dtype=weights.dtype)
-    for batch in _voxel_batches(weights.shape[1], voxel_batch):
-        out[:, batch] = (left @ _to_torch(weights[:, batch], device, dtype)).cpu().numpy()
+    for batch in voxel_batches(weights.shape[1], voxel_batch):
+        out[:, batch] = (left @ to_torch(weights[:, batch], device, dtype)).cpu().numpy()
     return out
 
 
@@ -194,7 +194,7 @@ class RidgeCV(MultiOutputMixin, RegressorMixin, BaseEstimator):
     def fit(self, X, Y) -> "RidgeCV":
         """Fit on training features ``X`` (n, p) and responses ``Y`` (n, V); arrays or memmaps."""
         X_in = X
-        X, Y = _check_2d(X, "X"), _check_2d(Y, "Y")
+        X, Y = check_2d(X, "X"), check_2d(Y, "Y")
         n, p = X.shape
         if Y.shape[0] != n:
             raise ValueError(f"X and Y must have the same number of rows, got {n} and {Y.shape[0]}")
@@ -202,7 +202,7 @@ class RidgeCV(MultiOutputMixin, RegressorMixin, BaseEstimator):
             raise ValueError(f"n_samples={n}: cross-validation needs at least 2 samples")
         validate_data(self, X_in, reset=True, skip_check_array=True)  # n_features_in_, feature_names_in_
         solver = resolve_solver(self.solver, n, p)
-        alphas = _check_alphas(self.alphas)
+        alphas = check_alphas(self.alphas)
         scoring = check_scoring(self.scoring)
         splits = kfold_splits(n, self.cv)
         device, dtype = torch.device(self.device), compute_dtype(X.dtype)
@@ -245,7 +245,7 @@ class RidgeCV(MultiOutputMixin, RegressorMixin, BaseEstimator):
         if not hasattr(self, "solver_"):
             raise NotFittedError(f"this {type(self).__name__} is not fitted yet; call fit(X, Y) first")
         X_in = X
-        X = _check_2d(X, "X")
+        X = check_2d(X, "X")
         validate_data(self, X_in, reset=False, skip_check_array=True)  # feature count (and names) as in fit
         return X
 
@@ -256,7 +256,7 @@ class RidgeCV(MultiOutputMixin, RegressorMixin, BaseEstimator):
 
     def _predict_without_intercept(self, X) -> np.ndarray:
         X = self._check_fitted_input(X)
-        _check_finite(X, self.chunk_size)
+        check_finite(X, self.chunk_size)
         device, dtype = torch.device(self.device), self.dtype_
         left = new_data_factor(X, self.solver_, getattr(self, "X_fit_", None), self.mean_, self.scale_, self.z_bound_,
                                self.chunk_size, device=device, dtype=dtype, progress=self.progress)
@@ -271,7 +271,7 @@ class RidgeCV(MultiOutputMixin, RegressorMixin, BaseEstimator):
         called ``y`` as scikit-learn's scorers pass them (``score(X, y=...)``).
         """
         X = self._check_fitted_input(X)
-        Y = _check_2d(y, "Y")
+        Y = check_2d(y, "Y")
         if Y.shape[0] != X.shape[0]:
             raise ValueError(f"X and Y must have the same number of rows, got {X.shape[0]} and {Y.shape[0]}")
         # r ignores the intercept; in float32, adding it first would round away
@@ -290,9 +290,9 @@ class RidgeCV(MultiOutputMixin, RegressorMixin, BaseEstimator):
         if self.solver_ == "primal":
             return self.coef_[:, voxels]
         device, dtype = torch.device(self.device), self.dtype_
-        dual = _to_torch(self.dual_coef_[:, voxels], device, dtype)
+        dual = to_torch(self.dual_coef_[:, voxels], device, dtype)
         out = np.empty((self.n_features_in_, dual.shape[1]), dtype=self.dual_coef_.dtype)
-        for cols in _column_chunks(self.n_features_in_, self.chunk_size):
-            Z = _zscored_columns(self.X_fit_, cols, self.mean_, self.scale_, device=device, dtype=dtype)[0]
+        for cols in column_chunks(self.n_features_in_, self.chunk_size):
+            Z = zscored_columns(self.X_fit_, cols, self.mean_, self.scale_, device=device, dtype=dtype)[0]
             out[cols] = (Z.T @ dual).cpu().numpy()
         return out

@@ -14,12 +14,12 @@ def compute_dtype(X_dtype) -> torch.dtype:
     return torch.float64 if np.dtype(X_dtype) == np.float64 else torch.float32
 
 
-def _bar(iterable, progress, **kw):
+def progress_bar(iterable, progress, **kw):
     # progress=None lets tqdm decide (shown on a terminal only)
     return tqdm(iterable, disable=None if progress is None else not progress, leave=False, **kw)
 
 
-def _column_chunks(p: int, chunk_size: int | None) -> list[slice]:
+def column_chunks(p: int, chunk_size: int | None) -> list[slice]:
     step = p if not chunk_size else int(chunk_size)
     return [slice(start, min(start + step, p)) for start in range(0, p, step)]
 
@@ -31,11 +31,11 @@ def _view(a: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(a)
 
 
-def _to_torch(a: np.ndarray, device, dtype) -> torch.Tensor:
+def to_torch(a: np.ndarray, device, dtype) -> torch.Tensor:
     return _view(np.ascontiguousarray(a)).to(device=device, dtype=dtype)
 
 
-def _columns(A, cols: slice, device, dtype) -> torch.Tensor:
+def column_view(A, cols: slice, device, dtype) -> torch.Tensor:
     """``A[:, cols]`` for an (n, p) array or memory map, as a tensor that may share memory with ``A``.
 
     The column slice of a row-major array is strided; numpy would copy it on
@@ -48,17 +48,17 @@ def _columns(A, cols: slice, device, dtype) -> torch.Tensor:
     except (TypeError, ValueError):  # byte order or dtype torch cannot view
         whole = None
     if whole is None or whole.dim() != 2:
-        return _to_torch(np.asarray(A[:, cols]), device, dtype)
+        return to_torch(np.asarray(A[:, cols]), device, dtype)
     return whole[:, cols].to(device=device, dtype=dtype)
 
 
-def _zscored_columns(X, cols: slice, mean=None, scale=None, *, device="cpu", dtype=torch.float32, bound=None):
+def zscored_columns(X, cols: slice, mean=None, scale=None, *, device="cpu", dtype=torch.float32, bound=None):
     """Columns ``cols`` of ``X`` z-scored in ``dtype``, with these rows' statistics unless given.
 
     Returns ``(Z, mean, scale)``; the statistics (float64 arrays) only when computed here.
     With given statistics, ``bound`` clips the z-scores to ``[-bound, bound]``.
     """
-    block = _columns(X, cols, device, dtype)  # may share memory with X: no in-place ops on it
+    block = column_view(X, cols, device, dtype)  # may share memory with X: no in-place ops on it
     if mean is not None:
         m = torch.as_tensor(mean[cols], device=device, dtype=dtype)
         Z = (block - m).div_(torch.as_tensor(scale[cols], device=device, dtype=dtype))
@@ -108,7 +108,7 @@ class ZScoredFeatures:
 GRAM_BLOCK_ROWS = 420
 
 
-def _gram_blocks(n: int) -> list[tuple[int, int]]:
+def gram_blocks(n: int) -> list[tuple[int, int]]:
     edges = np.linspace(0, n, max(1, round(n / GRAM_BLOCK_ROWS)) + 1).astype(int)
     return list(zip(edges[:-1], edges[1:]))
 
@@ -140,10 +140,10 @@ def zscore_kernel(X, chunk_size=None, *, device="cpu", dtype=torch.float32, prog
     """
     n, p = X.shape
     K = torch.zeros(n, n, device=device, dtype=dtype)
-    blocks = _gram_blocks(n)
+    blocks = gram_blocks(n)
     means, scales = [], []
-    for cols in _bar(_column_chunks(p, chunk_size), progress, desc="kernel"):
-        Z, mean, scale = _zscored_columns(X, cols, device=device, dtype=dtype)
+    for cols in progress_bar(column_chunks(p, chunk_size), progress, desc="kernel"):
+        Z, mean, scale = zscored_columns(X, cols, device=device, dtype=dtype)
         _add_gram(K, Z, blocks)
         means.append(mean)
         scales.append(scale)
@@ -153,8 +153,8 @@ def zscore_kernel(X, chunk_size=None, *, device="cpu", dtype=torch.float32, prog
 def zscore_features(X, chunk_size=None, mean=None, scale=None, *, device="cpu", dtype=torch.float32,
                     bound=None) -> ZScoredFeatures:
     """Z-score ``X`` (n, p), returning ``Xz`` whole; with its own statistics unless given (then clipped to ``bound``)."""
-    parts = [_zscored_columns(X, cols, mean, scale, device=device, dtype=dtype, bound=bound)
-             for cols in _column_chunks(X.shape[1], chunk_size)]
+    parts = [zscored_columns(X, cols, mean, scale, device=device, dtype=dtype, bound=bound)
+             for cols in column_chunks(X.shape[1], chunk_size)]
     if mean is None:
         mean, scale = np.concatenate([m for _, m, _ in parts]), np.concatenate([s for _, _, s in parts])
     return ZScoredFeatures(mean, scale, torch.cat([z for z, _, _ in parts], dim=1))
@@ -167,9 +167,9 @@ def cross_kernel(X_new, X_fit, mean, scale, chunk_size=None, *, device="cpu", dt
     ``Z(X_new)`` is clipped to ``[-bound, bound]`` (see the module docstring).
     """
     K = torch.zeros(X_new.shape[0], X_fit.shape[0], device=device, dtype=dtype)
-    for cols in _bar(_column_chunks(X_fit.shape[1], chunk_size), progress, desc="kernel"):
-        Z_new = _zscored_columns(X_new, cols, mean, scale, device=device, dtype=dtype, bound=bound)[0]
-        Z_fit = _zscored_columns(X_fit, cols, mean, scale, device=device, dtype=dtype)[0]
+    for cols in progress_bar(column_chunks(X_fit.shape[1], chunk_size), progress, desc="kernel"):
+        Z_new = zscored_columns(X_new, cols, mean, scale, device=device, dtype=dtype, bound=bound)[0]
+        Z_fit = zscored_columns(X_fit, cols, mean, scale, device=device, dtype=dtype)[0]
         K.addmm_(Z_new, Z_fit.T)
     return K
 

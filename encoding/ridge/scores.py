@@ -9,8 +9,8 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from .bases import SpectralBasis, _centre
-from .kernels import _bar, _columns, _to_torch
+from .bases import SpectralBasis, centre
+from .kernels import progress_bar, column_view, to_torch
 
 
 def default_alphas() -> np.ndarray:
@@ -44,7 +44,7 @@ def most_regularised(scores: np.ndarray, dof: np.ndarray, tol: float) -> np.ndar
 
 
 
-def _voxel_batches(V: int, batch: int) -> list[slice]:
+def voxel_batches(V: int, batch: int) -> list[slice]:
     return [slice(start, min(start + batch, V)) for start in range(0, V, batch)]
 
 
@@ -114,7 +114,7 @@ def alpha_components(basis: SpectralBasis, alphas, n_targets: int, rtol: float |
         return AlphaComponents(coef, basis.project.T.contiguous(), left.T.contiguous(), scale)
     # Predictions ignore a constant added to the targets in exact arithmetic;
     # centring the rows keeps it so after rounding
-    return AlphaComponents(coef, None, _centre(left @ basis.project, 1).T.contiguous(), scale)
+    return AlphaComponents(coef, None, centre(left @ basis.project, 1).T.contiguous(), scale)
 
 
 def _runs(index: np.ndarray) -> list[tuple[int, int, int]]:
@@ -217,9 +217,9 @@ def cv_scores(bases: Sequence[SpectralBasis], Y, alphas, *, y_mean=None, voxel_b
     # one batch of component predictions (batch x K m) near 32 MiB
     batch_size = voxel_batch or max(64, 2**23 // max(c.left_t.shape[1] for c in comps))
     bar = tqdm(total=V, disable=None if progress is None else not progress, leave=False, desc="ridge CV", unit="voxel")
-    for batch in _voxel_batches(V, batch_size):
+    for batch in voxel_batches(V, batch_size):
         # voxels first (batch, n): every fold reads its rows as contiguous columns
-        Y_t = (_columns(Y, batch, device, dtype) - _to_torch(y_mean[batch], device, dtype)).T.contiguous()
+        Y_t = (column_view(Y, batch, device, dtype) - to_torch(y_mean[batch], device, dtype)).T.contiguous()
         for f, (comp, pairs, (train, test)) in enumerate(zip(comps, coef_pairs, rows)):
             K = comp.coef.shape[1]
             first = comp.left_t if comp.right_t is None else comp.right_t
@@ -227,7 +227,7 @@ def cv_scores(bases: Sequence[SpectralBasis], Y, alphas, *, y_mean=None, voxel_b
             if comp.right_t is not None:
                 G = G @ comp.left_t
             G = G.view(G.shape[0], K, -1)  # (batch, K, m): the components' held-out predictions
-            Y_te_t = _centre(_gather_columns(Y_t, test), 1)
+            Y_te_t = centre(_gather_columns(Y_t, test), 1)
             # per voxel, over the held-out rows: pred_a . pred_a = c_a^T (G G^T) c_a, pred_a . y = c_a^T (G y)
             pp = torch.bmm(G, G.transpose(1, 2)).reshape(G.shape[0], -1) @ pairs
             cross = torch.bmm(G, Y_te_t[:, :, None])[:, :, 0] @ comp.coef.T
@@ -308,8 +308,8 @@ def refit(basis: SpectralBasis, Y, alphas, alpha_index, *, shared: bool, y_mean=
     n_targets = n_targets or V
     if shared and m * r * n_train + m * n_train * n_targets < r * (n_train + m) * n_targets:
         single = (basis.expand * d[:, alpha_index[0]]) @ basis.project
-    for batch in _bar(_voxel_batches(V, voxel_batch), progress, desc="ridge refit"):
-        Yb = _columns(Y, batch, device, dtype)
+    for batch in progress_bar(voxel_batches(V, voxel_batch), progress, desc="ridge refit"):
+        Yb = column_view(Y, batch, device, dtype)
         if y_mean is not None:
             Yb = Yb - torch.as_tensor(y_mean[batch], device=device, dtype=dtype)
         w = single @ Yb if single is not None else basis.expand @ (d[:, index[batch]] * (basis.project @ Yb))

@@ -31,8 +31,8 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, replace
 
-from encoding.errors import InputError
-from encoding.hardware import FastPath, fast_path, resolve_device
+from encoding.base.errors import InputError
+from encoding.base.hardware import FastPath, fast_path, resolve_device
 
 
 @dataclass(frozen=True)
@@ -58,7 +58,7 @@ class Budget:
     crop_size: int
     natural_images: int
     image_size: int
-    # The fast path where the device has one (encoding.hardware.fast_path: bf16 autocast
+    # The fast path where the device has one (encoding.base.hardware.fast_path: bf16 autocast
     # only where it is native); the numerics change, and the choice is recorded.
     fast: bool = True
 

@@ -26,8 +26,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .notation import build_network, output_shape
-from .siamese import NATURAL_HEADS, SiameseNet, he_init
+from features.egomotion.notation import build_network, output_shape
+from features.egomotion.siamese import NATURAL_HEADS, SiameseNet, he_init
 
 #: BCNN layers whose two maps are correlated, and the largest displacement (in cells of that map):
 #: conv2 (stride 8) for where things moved to within a few pixels, conv5 (stride 16) for the whole trunk.

@@ -48,10 +48,9 @@ import torch
 from torch import nn
 from tqdm.auto import tqdm
 
-from encoding.errors import InputError
-
-from .correspondences import KeypointPair
-from .networks import natural_trunk, normalize_rgb
+from encoding.base.errors import InputError
+from features.egomotion.correspondences import KeypointPair
+from features.egomotion.networks import natural_trunk, normalize_rgb
 
 #: The layers of Fig. 2.4.
 LAYERS = ("conv3", "conv4")
@@ -141,9 +140,8 @@ class Trunk:
 
 def random_trunk(seed: int, name: str = "random") -> Trunk:
     """CaffeNet conv1-pool5 with the egomotion network's He initialisation, seeded (the seed's AlexNet-Rand)."""
+    from features.egomotion.train import seeded
     from features.weights import state_dict_sha256
-
-    from .train import seeded
 
     with seeded(seed, "cpu"):
         module = natural_trunk()
@@ -160,9 +158,8 @@ def caffenet_file_trunk(name: str, path: Path) -> Trunk:
     fc6-fc8 are not needed here) or the trunk alone (``conv1.weight`` ...).
     """
     from features.caffenet import caffenet_trunk
+    from features.egomotion.state_dicts import load_state
     from features.weights import file_sha256, read_sidecar
-
-    from .files import load_state
 
     state = load_state(path)
     if any(k.startswith("features.") for k in state):

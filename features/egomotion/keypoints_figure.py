@@ -14,7 +14,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 
-from .keypoints import KeypointRow
+from features.egomotion.keypoints import KeypointRow
 
 _STYLES = {"conv3": "-", "conv4": "--"}
 _HATCH = {"conv3": "", "conv4": "//"}

@@ -20,10 +20,9 @@ import torch
 from torch import nn
 
 from features.caffenet import caffenet_trunk
-
-from .correlation import correlation_siamese
-from .notation import LayerDefaults, build_network, output_shape
-from .siamese import NATURAL_HEADS, SiameseNet, he_init  # noqa: F401  (re-exported: the networks' base pieces)
+from features.egomotion.correlation import correlation_siamese
+from features.egomotion.notation import LayerDefaults, build_network, output_shape
+from features.egomotion.siamese import NATURAL_HEADS, SiameseNet, he_init  # noqa: F401  (re-exported: the networks' base pieces)
 
 DIGIT_BCNN = "C96-P-C256-P"
 DIGIT_TCNN = "F1000-D-Op"

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from encoding.errors import InputError
+from encoding.base.errors import InputError
 
 _TOKEN = {
     "C": re.compile(r"^C(?P<k>\d+)(?:k(?P<kernel>\d+))?(?:s(?P<stride>\d+))?(?:p(?P<pad>\d+))?$"),

@@ -2,7 +2,7 @@
 
 Each source is a (protocol, pretraining pairs, finetune.csv) triple: the file's pretrained methods sit at those
 pairs, its scratch rows (no pretraining) are the protocol's line. Every point is the mean ± sd over the runs of
-one file, so nothing is copied by hand; the seed's Table 2.1 (:data:`encoding.published.SEED_DIGIT_ERRORS`, at its
+one file, so nothing is copied by hand; the seed's Table 2.1 (:data:`encoding.report.published.SEED_DIGIT_ERRORS`, at its
 5M pairs) is drawn as stars beside ours.
 """
 from __future__ import annotations
@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from encoding.published import SEED_DIGIT_ERRORS
+from encoding.report.published import SEED_DIGIT_ERRORS
 
 METHODS = ("scratch", "sfa_m10", "sfa_m100", "egomotion")
 LABELS = (100, 300)

@@ -7,7 +7,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .notation import OutputHeads
+from features.egomotion.notation import OutputHeads
 
 #: The natural-image egomotion heads: 20 bins each of pan (tx, ty), zoom and roll.
 NATURAL_HEADS = {"tx": 20, "ty": 20, "zoom": 20, "rotation": 20}

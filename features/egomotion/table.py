@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from encoding.published import SEED_DIGIT_ERRORS, SEED_NOTE  # noqa: F401  (the seed's Table 2.1, re-exported)
+from encoding.report.published import SEED_DIGIT_ERRORS, SEED_NOTE  # noqa: F401  (the seed's Table 2.1, re-exported)
 
 METHOD_ORDER = ("scratch", "sfa_m10", "sfa_m100", "egomotion")
 METHOD_LABELS = {

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-from encoding.hardware import cpu_flags
+from encoding.base.hardware import cpu_flags
 
 #: ``bench/bench_egomotion.py``'s digit-step rates (pairs/s, 2 torch threads, nothing else running), by CPU kind
 #: and precision (dtype, channels_last). The kinds are :func:`cpu_kind`'s.

@@ -16,15 +16,14 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from encoding.atomic import atomic_file
-from encoding.errors import InputError
-from encoding.hardware import EXACT, FastPath
-
-from .camera import CameraRanges, sample_camera_pairs
-from .losses import contrastive_loss, egomotion_loss, feature_distance
-from .networks import SiameseNet, digit_siamese, natural_siamese, normalize_digits, normalize_rgb
-from .pairs import sample_digit_pairs
-from .throughput import ThroughputLog
+from encoding.base.atomic import atomic_file
+from encoding.base.errors import InputError
+from encoding.base.hardware import EXACT, FastPath
+from features.egomotion.natural_pairs import CameraRanges, sample_camera_pairs
+from features.egomotion.losses import contrastive_loss, egomotion_loss, feature_distance
+from features.egomotion.networks import SiameseNet, digit_siamese, natural_siamese, normalize_digits, normalize_rgb
+from features.egomotion.digits_pairs import sample_digit_pairs
+from features.egomotion.throughput import ThroughputLog
 
 METHODS = ("egomotion", "sfa")
 

@@ -17,10 +17,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Callable
 
-from encoding.atomic import atomic_file
-from encoding.errors import InputError
-
-from features.egomotion.files import read_json, say
+from encoding.base.atomic import atomic_file
+from encoding.base.errors import InputError
+from p2v.egomotion.files import read_json, say
 from features.egomotion.scaling import LABELS, format_points, plot_scaling, read_points, write_points
 
 #: The snapshots the chain writes at the paper budget (pairs); other budgets take none unless asked.
@@ -59,7 +58,10 @@ def run_chain(a, command: Callable[[list[str]], int]) -> None:
     step("finetune", out / "finetune", ["finetune", "--pretrained", str(pretrain), *finetune,
                                         "--labels", ",".join(map(str, a.labels))])
     protocol = f"{a.protocol}/{a.protocol}"
-    sources = [(protocol, _pairs(pretrain / m), out / "finetune" / "finetune.csv") for m in _methods(pretrain)]
+    # one source per file and pairs: the final nets were pretrained together (the same pairs), and a source per
+    # method would read each of their runs, scratch's too, once per method
+    final_pairs = sorted({_pairs(pretrain / m) for m in _methods(pretrain)})
+    sources = [(protocol, pairs, out / "finetune" / "finetune.csv") for pairs in final_pairs]
     labels = [n for n in a.labels if n in LABELS] or a.labels[:1]
     for folder in _snapshot_folders(pretrain):
         target = out / "finetune_snapshots" / f"{folder.parent.name.removesuffix('_snapshots')}_{folder.name}"

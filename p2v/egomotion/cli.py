@@ -26,8 +26,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from encoding.errors import InputError
-
+from encoding.base.errors import InputError
 from features.egomotion.budgets import BUDGETS, PROTOCOLS
 
 PROG = "p2v egomotion"
@@ -204,8 +203,14 @@ def _cmd_pretrain(a) -> int:
 
 def _cmd_finetune(a) -> int:
     from p2v.egomotion.run import run_finetune
+    from p2v.egomotion.settings import FinetuneSettings
 
-    run_finetune(a)
+    run_finetune(FinetuneSettings(
+        pretrained=a.pretrained, out=a.out, labels=a.labels, per_category=a.per_category, runs=a.runs,
+        scratch=a.scratch, n_images=a.n_images, test_limit=a.test_limit, budget=a.budget, protocol=a.protocol,
+        iterations=a.iterations, batch_size=a.batch_size, lr=a.lr, mnist=a.mnist, download=a.download, seed=a.seed,
+        device=a.device, fast=a.fast, compute_dtype=a.compute_dtype, quiet=a.quiet, force=a.force,
+    ))
     return 0
 
 

@@ -16,10 +16,9 @@ import re
 import time
 from pathlib import Path
 
-from encoding.atomic import atomic_directory
-from encoding.errors import InputError
-
-from features.egomotion.files import find_weights, say, write_csv, write_json
+from encoding.base.atomic import atomic_directory
+from encoding.base.errors import InputError
+from p2v.egomotion.files import find_weights, say, write_csv, write_json
 
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]*$")
 
@@ -76,8 +75,7 @@ def check_inputs(a) -> tuple[list[tuple[str, Path]], list[float]]:
 
 
 def keypoints_command(a) -> None:
-    from encoding.hardware import resolve_device
-
+    from encoding.base.hardware import resolve_device
     from features.egomotion import correspondences as cs
     from features.egomotion import keypoints as kp
     from features.egomotion.keypoints_figure import save_keypoint_figure

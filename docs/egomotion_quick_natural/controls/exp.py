@@ -2,8 +2,8 @@
 import argparse, json, math, time, sys
 import numpy as np, torch, torch.nn as nn, torch.nn.functional as F
 sys.path.insert(0, ".")  # run from the repository root
-from features.egomotion.natural import load_natural_images
-from features.egomotion.camera import CameraRanges, sample_camera_pairs
+from features.egomotion.natural_data import load_natural_images
+from features.egomotion.natural_pairs import CameraRanges, sample_camera_pairs
 from features.egomotion.networks import natural_siamese, normalize_rgb, he_init
 from features.egomotion.notation import OutputHeads
 
