@@ -1,8 +1,9 @@
 """Architectures and their weights: built with their own init (seeded), from ImageNet or from a state_dict file.
 
 Weights (contract): ``"random"`` (``torch.manual_seed(seed)`` before
-construction, the model's own init), ``"imagenet"`` (torchvision's file, read
-from the torch hub cache only: there is no network) or the path of a
+construction, the model's own init), ``"imagenet"`` (torchvision's file in the
+torch hub cache, downloaded there on first use as torchvision does, its SHA256
+checked against the prefix in its name: :func:`fetch_imagenet_file`) or the path of a
 state_dict file, whose keys are renamed to fit (a ``module.`` or siamese
 ``base.`` prefix dropped, ``features.`` added for a bare conv trunk). Every
 network is identified by the sha256 of its tensors (and of its file).
@@ -15,9 +16,12 @@ content is recorded with the weights (``weights_info["sidecar"]``) and
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
+import http.client
 import json
 import os
+import urllib.error
 from collections import OrderedDict
 from dataclasses import dataclass
 from difflib import get_close_matches
@@ -28,10 +32,9 @@ from urllib.parse import urlparse
 import torch
 from torch import nn
 
-from encoding.errors import InputError
-
-from .caffenet import CAFFENET_LAYERS, CaffeNet
-from .caffenet import INPUT_SIZE as CAFFENET_INPUT_SIZE
+from encoding.base.errors import InputError
+from features.caffenet import CAFFENET_LAYERS, CaffeNet
+from features.caffenet import INPUT_SIZE as CAFFENET_INPUT_SIZE
 
 #: Layer name -> graph node of torchvision's AlexNet (the ReLU outputs).
 ALEXNET_LAYERS = OrderedDict(
@@ -96,9 +99,25 @@ class ImageNetFile:
     def cached(self) -> bool:
         return self.path.is_file()
 
+    @property
+    def hash_prefix(self) -> str | None:
+        """The first hex digits of the file's SHA256, read from its name as torch.hub does (``...-7be5be79.pth``)."""
+        match = torch.hub.HASH_REGEX.search(self.path.name)
+        return match.group(1) if match else None
 
-def imagenet_file(model: str) -> ImageNetFile:
-    """The ImageNet weights file of ``model`` (nothing is read or downloaded); InputError for caffenet."""
+
+def imagenet_file(model: str, url: str | None = None) -> ImageNetFile:
+    """The ImageNet weights file of ``model`` (nothing is read or downloaded); InputError for caffenet.
+
+    Parameters
+    ----------
+    model : str
+        A torchvision classification model name (``"alexnet"`` ...).
+    url : str, optional
+        Where to download it from instead of torchvision's URL (a mirror; tests use a loopback
+        server). The file in the cache is named after the URL's last component, and that name
+        carries the hash prefix the download is checked against.
+    """
     import torchvision
 
     if model == "caffenet":
@@ -107,8 +126,66 @@ def imagenet_file(model: str) -> ImageNetFile:
             "(e.g. converted from Caffe's bvlc_reference_caffenet)"
         )
     entry = torchvision.models.get_model_weights(model).DEFAULT
-    filename = os.path.basename(urlparse(entry.url).path)
-    return ImageNetFile(str(entry), Path(torch.hub.get_dir()) / "checkpoints" / filename, entry.url)
+    url = url or entry.url
+    filename = os.path.basename(urlparse(url).path)
+    return ImageNetFile(str(entry), Path(torch.hub.get_dir()) / "checkpoints" / filename, url)
+
+
+def fetch_imagenet_file(found: ImageNetFile, progress: bool = True) -> Path:
+    """``found.path``, downloaded from ``found.url`` first when it is not in the cache.
+
+    As torchvision's first use: :func:`torch.hub.download_url_to_file` with a progress bar on
+    stderr, the SHA256 checked against the prefix in the file name. It writes a temporary
+    ``.partial`` file beside the target and renames it only once the hash matched (removing it
+    otherwise, or on an interrupt), so the cache never holds a partial or damaged file; the
+    directories made for it are removed again when the download fails. A file already in the
+    cache is used as it is (torch does not check it again either).
+
+    Raises
+    ------
+    InputError
+        The download failed (no network, refused, timed out, HTTP error, cache not writable),
+        naming the URL, the cache path and how to put the file there by hand; or the downloaded
+        file's hash does not match its name.
+    """
+    if found.cached:
+        return found.path
+    by_hand = (
+        f"download {found.url} on a machine that can reach it and copy it to {found.path} (or set TORCH_HOME "
+        f"to a directory whose hub/checkpoints/ holds it), or pass --weights PATH to a state_dict file"
+    )
+    # A failed download leaves no new directory either (e.g. ~/.cache/torch offline): those it made, deepest first.
+    made = [d for d in (found.path.parent, *found.path.parent.parents) if not d.exists()]
+    try:
+        found.path.parent.mkdir(parents=True, exist_ok=True)
+        torch.hub.download_url_to_file(found.url, str(found.path), hash_prefix=found.hash_prefix, progress=progress)
+    except (OSError, http.client.HTTPException) as exc:  # URLError, refused, timeouts, a connection cut short
+        # urlopen wraps the socket's error: "[Errno 111] Connection refused" says more than "<urlopen error ...>"
+        wrapped = isinstance(exc, urllib.error.URLError) and not isinstance(exc, urllib.error.HTTPError)
+        cause = exc.reason if wrapped else exc
+        raise InputError(
+            f"ImageNet weights {found.name} are not in the torch hub cache and could not be downloaded "
+            f"({_one_line(cause) or type(cause).__name__}): {by_hand}"
+        ) from None
+    except RuntimeError as exc:
+        if not str(exc).startswith("invalid hash value"):  # torch.hub's wording for a hash mismatch
+            raise
+        raise InputError(
+            f"ImageNet weights {found.name} downloaded from {found.url} do not match the SHA256 prefix in their name "
+            f"({_one_line(exc)}), so nothing was put at {found.path}: try again, or {by_hand}"
+        ) from None
+    finally:
+        if not found.cached:
+            for directory in made:
+                with contextlib.suppress(OSError):  # not empty: something else was put there meanwhile
+                    directory.rmdir()
+    return found.path
+
+
+def _one_line(exc: object) -> str:
+    """An exception's text as a phrase for a one-line message: its first line, 200 characters at most ("" if none)."""
+    text = str(exc).strip()
+    return text.splitlines()[0][:200] if text else ""
 
 
 def _read_state_dict(path: Path) -> dict[str, torch.Tensor]:
@@ -117,8 +194,8 @@ def _read_state_dict(path: Path) -> dict[str, torch.Tensor]:
     try:
         obj = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:
-        reason = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else ""
-        raise InputError(f"cannot be read as a PyTorch state_dict ({type(exc).__name__}: {reason})", path) from None
+        reason = f"{type(exc).__name__}: {_one_line(exc)}"
+        raise InputError(f"cannot be read as a PyTorch state_dict ({reason})", path) from None
     # Training scripts often wrap the state_dict with their own bookkeeping.
     for key in ("state_dict", "model_state_dict", "model", "net"):
         if isinstance(obj, Mapping) and isinstance(obj.get(key), Mapping):
@@ -228,11 +305,20 @@ def _covers(missing: list[str], nodes: list[str]) -> bool:
     return all(node.split(".")[0] not in missing_top for node in nodes)
 
 
-def load_weights(model: str, weights: str | Path, seed: int, skeleton: nn.Module, nodes: list[str]) -> tuple[nn.Module, dict]:
+def load_weights(
+    model: str,
+    weights: str | Path,
+    seed: int,
+    skeleton: nn.Module,
+    nodes: list[str],
+    imagenet_url: str | None = None,
+) -> tuple[nn.Module, dict]:
     """The network ``model`` with ``weights`` and what identifies them (``weights_info``).
 
     ``skeleton`` is the architecture on the meta device; ``nodes`` the graph nodes
-    that will be read (a file may serve only those).
+    that will be read (a file may serve only those). ``weights="imagenet"`` downloads
+    torchvision's file into the torch hub cache on first use (:func:`fetch_imagenet_file`),
+    from ``imagenet_url`` when given instead of torchvision's URL (:func:`imagenet_file`).
     """
     weights_str = str(weights)
     if weights_str == "random":
@@ -241,14 +327,8 @@ def load_weights(model: str, weights: str | Path, seed: int, skeleton: nn.Module
         info["state_dict_sha256"] = state_dict_sha256(net.state_dict())
         return net, info
     if weights_str == "imagenet":
-        found = imagenet_file(model)
-        if not found.cached:
-            raise InputError(
-                f"ImageNet weights {found.name} are not in the torch hub cache and there is no network: "
-                f"download {found.url} elsewhere and put it at {found.path} (or set TORCH_HOME), "
-                f"or pass --weights PATH to a state_dict file"
-            )
-        net, info = _load_state_file(skeleton, model, found.path, nodes)
+        found = imagenet_file(model, imagenet_url)
+        net, info = _load_state_file(skeleton, model, fetch_imagenet_file(found), nodes)
         info.update(kind="imagenet", name=found.name)
         return net, info
     path = Path(weights_str)
