@@ -1,6 +1,6 @@
 """Headless Chromium driven over the DevTools protocol on a pipe (``--remote-debugging-pipe``): no port, no
-WebSocket library, only the standard library. Used by tests/test_page_browser.py, and as a script to take the
-README's screenshot with the same code::
+WebSocket library, only the standard library. Used by tests/test_page.py and tests/test_brain.py (through
+:func:`chromium_or_skip`), and as a script to take the README's screenshot with the same code::
 
     python tests/headless.py demo_out/page/index.html --screenshot docs/figures/page.png
 
@@ -25,12 +25,31 @@ from pathlib import Path
 LOCAL_SCHEMES = ("file:", "data:", "about:", "blob:", "chrome-error:")
 
 
+REQUIRE_BROWSER = "P2V_REQUIRE_BROWSER"  # set (to anything but "" or "0") by .ci/run
+
+
 def find_chromium() -> str | None:
     for name in ("chromium", "chromium-browser", "google-chrome", "chrome"):
         path = shutil.which(name)
         if path:
             return path
     return None
+
+
+def chromium_or_skip() -> str:
+    """The chromium executable; without one, skip the calling test with the reason, or fail it where
+    ``P2V_REQUIRE_BROWSER`` is set: CI sets it, so that a browser that could not be installed turns CI red instead
+    of leaving every browser check skipped behind a green run, while a user's ``make test`` without chromium
+    still skips and says why."""
+    import pytest
+
+    executable = find_chromium()
+    if executable is not None:
+        return executable
+    reason = "chromium not found (apt-get install chromium; .ci/run installs it)"
+    if os.environ.get(REQUIRE_BROWSER, "") not in ("", "0"):
+        pytest.fail(f"{reason}, and {REQUIRE_BROWSER} is set: the browser tests must run here", pytrace=False)
+    pytest.skip(reason)
 
 
 class Browser:

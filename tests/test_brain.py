@@ -13,12 +13,13 @@ matplotlib.use("Agg")
 import matplotlib.image as mpimg  # noqa: E402
 from matplotlib.backends.backend_agg import FigureCanvasAgg  # noqa: E402
 
-from encoding import brain  # noqa: E402
-from encoding.flatmap import flatmap_data, layer_palette  # noqa: E402
-from encoding.importing import lightbox_xy  # noqa: E402
-from encoding.report import load_fit  # noqa: E402
+from encoding.viz import volume_views as brain  # noqa: E402
+from encoding.viz.flatmap_data import flatmap_data
+from encoding.viz.colours import layer_palette  # noqa: E402
+from encoding.io.volume import lightbox_xy  # noqa: E402
+from encoding.fit import load_fit  # noqa: E402
 from encoding.study import Study, load_study, save_study  # noqa: E402
-from p2v.figures import write_figures  # noqa: E402
+from encoding.viz.fit_figures import write_figures  # noqa: E402
 from fake_fit import write_fake_fit  # noqa: E402
 
 nilearn = pytest.importorskip("nilearn")
@@ -251,7 +252,7 @@ def test_page_shows_the_brain_views_and_an_offline_viewer(mni, tmp_path):
     import html
     import re
 
-    from encoding.page import write_page
+    from encoding.page.analysis_page import write_page
 
     result = write_page([mni["fit"]], tmp_path / "P", figures=[mni["out"]], verbose=False)
     page = result.path.read_text()
@@ -261,11 +262,9 @@ def test_page_shows_the_brain_views_and_an_offline_viewer(mni, tmp_path):
     inside = html.unescape(page)
     assert "brainsprite" in inside.lower()  # the viewer itself, inline
     assert not re.search(r"""(?:src|href)\s*=\s*["']?\s*(?:https?:|//)""", inside, re.I)
-    from headless import find_chromium, visit  # tests/headless.py
+    from headless import chromium_or_skip, visit  # tests/headless.py
 
-    executable = find_chromium()
-    if executable is None:
-        pytest.skip("chromium not found (apt-get install chromium; .ci/run installs it)")
+    executable = chromium_or_skip()
     seen = visit(result.path, executable)
     assert seen.errors == [] and seen.requests == []
     assert all(i["decoded"] and i["naturalWidth"] > 0 for i in seen.images) and seen.hover["readout"]
@@ -276,7 +275,7 @@ def test_page_shows_the_brain_views_and_an_offline_viewer(mni, tmp_path):
 
 def test_mni_volume_study_is_projected_onto_the_vertices_nearest_its_voxels(mni):
     """Each drawn vertex's best space is that of a study voxel within reach of its white-to-pial line."""
-    from encoding import cortex
+    from encoding.viz import cortex_views as cortex
     from encoding.surface import flat_offsets, load_mesh
 
     mesh = load_mesh("fsaverage5")

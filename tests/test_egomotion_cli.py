@@ -62,16 +62,16 @@ def test_natural_chain_weights_load_into_caffenet(tmp_path, capsys):
     torch.testing.assert_close(state["features.conv1.weight"], siamese["base.conv1.weight"])
     # --change subtracts the initialisation the run started from: rebuilt from its seed, it is the trained
     # weights' nearest (two small steps away), far nearer than another seed's
-    from p2v.egomotion.run import _initial_conv1
+    from p2v.egomotion.run import initial_conv1
 
     trained = state["features.conv1.weight"]
-    near = float((trained - _initial_conv1(pre / "egomotion")).norm())
+    near = float((trained - initial_conv1(pre / "egomotion")).norm())
     info = json.loads((pre / "egomotion" / "pretrain.json").read_text())
     info["config"]["seed"] += 1
     other = tmp_path / "other"
     other.mkdir()
     (other / "pretrain.json").write_text(json.dumps(info))
-    assert 0 < near < 0.2 * float((trained - _initial_conv1(other)).norm())
+    assert 0 < near < 0.2 * float((trained - initial_conv1(other)).norm())
     assert main(["filters", "--weights", str(pre / "egomotion"), "--change", "--out", str(tmp_path / "d.png")]) == 0
     png = tmp_path / "conv1.png"
     assert main(["filters", "--weights", str(pre / "egomotion"), "--out", str(png)]) == 0
@@ -119,8 +119,8 @@ def test_errors_are_one_line(tmp_path, capsys):
 
 
 def test_weights_are_found_in_a_method_folder_or_a_pretrain_folder_of_one_method(tmp_path):
-    from encoding.errors import InputError
-    from features.egomotion.files import find_weights
+    from encoding.base.errors import InputError
+    from p2v.egomotion.files import find_weights
 
     pre = tmp_path / "pre"
     (pre / "sfa_m100").mkdir(parents=True)
@@ -137,8 +137,22 @@ def test_weights_are_found_in_a_method_folder_or_a_pretrain_folder_of_one_method
         find_weights(pre / "egomotion", ("caffenet.pt",))
 
 
+def _csv_rows(path) -> list[dict]:
+    with open(path, newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def _files_and_stamps(folder) -> dict:
+    """Every file under ``folder``: its bytes and its modification time (ns), by relative path."""
+    return {str(p.relative_to(folder)): (p.read_bytes(), p.stat().st_mtime_ns)
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
 def test_the_chain_runs_end_to_end_at_a_tiny_budget_and_resumes(tmp_path, capsys):
-    """pretrain (all methods, a snapshot each) -> finetune -> snapshot finetunes -> table -> scaling, then again."""
+    """pretrain (all methods, a snapshot each) -> finetune -> snapshot finetunes -> table -> scaling, then again:
+    the table's rows are the methods (parsed, not searched for), each scaling point is the mean and sd of the runs
+    in the finetune.csv it names, at the pairs that network had seen, and the rerun leaves every step's files as
+    they were, bytes and modification times."""
     egomotion = main
 
     out = tmp_path / "chain"
@@ -149,15 +163,27 @@ def test_the_chain_runs_end_to_end_at_a_tiny_budget_and_resumes(tmp_path, capsys
     methods = {"egomotion", "sfa_m10", "sfa_m100"}
     assert {p.name for p in (out / "pretrain").iterdir()} == methods | {f"{m}_snapshots" for m in methods}
     assert {p.name for p in (out / "finetune_snapshots").iterdir()} == {f"{m}_8" for m in methods}
-    table = (out / "table" / "table.csv").read_text()
-    assert all(m in table for m in methods | {"scratch"})
-    with (out / "scaling.csv").open() as f:
-        points = list(csv.DictReader(f))
+    table = _csv_rows(out / "table" / "table.csv")
+    assert sorted((r["method"], r["n_labels"]) for r in table) == sorted((m, "100") for m in methods | {"scratch"})
+    points = _csv_rows(out / "scaling.csv")
     # every method at its snapshot (8 pairs) and at the end (16 pairs), scratch once at 0
     assert sorted((p["method"], int(p["pairs"])) for p in points) == sorted(
         [("scratch", 0)] + [(m, n) for m in methods for n in (8, 16)])
+    for p in points:
+        method, pairs = p["method"], int(p["pairs"])
+        final = method == "scratch" or pairs == json.loads(
+            (out / "pretrain" / method / "pretrain.json").read_text())["pairs_seen"]
+        assert p["source"] == ("finetune/finetune.csv" if final else f"finetune_snapshots/{method}_{pairs}/finetune.csv")
+        errors = [float(r["error"]) for r in _csv_rows(out / p["source"])
+                  if r["method"] == method and r["n_labels"] == p["n_labels"]]
+        assert int(p["runs"]) == len(errors) == 1
+        assert float(p["error_mean"]) == pytest.approx(np.mean(errors), abs=1e-12)
     assert (out / "scaling.png").stat().st_size > 0
+    steps = ("pretrain", "finetune", "finetune_snapshots", "table")
+    before = {step: _files_and_stamps(out / step) for step in steps}
     capsys.readouterr()
     assert egomotion(args) == 0  # again: every step is there and kept
+    assert {step: _files_and_stamps(out / step) for step in steps} == before
+    assert _csv_rows(out / "scaling.csv") == points
     said = capsys.readouterr().out
     assert said.count("done in an earlier run, kept") == 3 + 3  # pretrain, finetune, table + three snapshot finetunes

@@ -113,15 +113,36 @@ def test_snapshots_survive_a_kill_and_equal_the_uninterrupted_runs(tmp_path):
         assert not torch.equal(a["conv1.weight"], b["conv1.weight"])
 
 
-def test_a_snapshot_is_finetuned_like_any_pretrained_net(tmp_path):
+def test_a_snapshot_is_finetuned_like_any_pretrained_net(tmp_path, monkeypatch):
+    """Finetuning a snapshot folder starts from the snapshot's weights: the network handed to the finetuning is,
+    tensor for tensor, the snapshot's bcnn.pt, and not the run's final weights (which differ from it)."""
+    import features.egomotion.digits_evaluate as evaluate
+
     pre = tmp_path / "pre"
     assert main(["pretrain", "--method", "egomotion", "--iterations", "4", "--batch-size", "4", "--snapshots", "8",
                  "--out", str(pre), *TINY]) == 0
+    started_from = {}
+    real = evaluate.finetune_digits
+
+    def recording(bases, *args, **kwargs):
+        # copies taken before the first step: what finetuning starts from, not what it ends with
+        started_from.update({m: {k: v.detach().clone() for k, v in b.state_dict().items()}
+                             for m, b in bases.items() if b is not None})
+        return real(bases, *args, **kwargs)
+
+    monkeypatch.setattr(evaluate, "finetune_digits", recording)
     out = tmp_path / "ft"
     assert main(["finetune", "--pretrained", str(pre / "egomotion_snapshots" / "8"), "--no-scratch", "--labels", "100",
                  "--runs", "1", "--iterations", "2", "--test-limit", "50", "--out", str(out), *TINY]) == 0
     info = json.loads((out / "finetune.json").read_text())
     assert info["pretrained"].endswith("8") and list(info["finetune_seconds"]) == ["egomotion"]
+    assert list(started_from) == ["egomotion"]
+    snapshot = torch.load(pre / "egomotion_snapshots" / "8" / "bcnn.pt", weights_only=True)
+    final = torch.load(pre / "egomotion" / "bcnn.pt", weights_only=True)
+    assert list(started_from["egomotion"]) == list(snapshot)
+    for k in snapshot:
+        assert torch.equal(started_from["egomotion"][k], snapshot[k]), k
+    assert any(not torch.equal(snapshot[k], final[k]) for k in snapshot)  # the two are told apart
 
 
 @pytest.mark.parametrize("snapshots, message", [("7", "whole number of batches"), ("320", "not within the run")])

@@ -114,8 +114,8 @@ def test_sections_come_in_the_protocols_order(analysis):
 def test_hover_positions_are_the_voxels_pixels(analysis):
     """At each fitted voxel's recorded pixel the accuracy map shows that voxel's colour (viridis of its r), but
     where an ROI's name is written over the voxel (two voxels either side of the label's centre)."""
-    from encoding.figures import roi_label_positions, voxel_pitch
-    from encoding.flatmap import accuracy_colors, accuracy_vmax
+    from encoding.viz.flatmaps import roi_label_positions, voxel_pitch
+    from encoding.viz.colours import accuracy_colors, accuracy_vmax
 
     parsed = parse(analysis["html"])
     src = {attrs.get("data-voxels"): attrs["src"] for tag, attrs in parsed.tags if tag == "img"}
@@ -184,9 +184,9 @@ def test_study_section_counts_kept_and_dropped(analysis):
 
 
 def test_seed_table_only_for_the_seeds_presets(analysis):
-    from encoding.page import read_inputs
-    from encoding.page_sections import table_section
-    from encoding.published import SEED_TABLE_9_1
+    from encoding.page.analysis_page import read_inputs
+    from encoding.page.sections import table_section
+    from encoding.report.published import SEED_TABLE_9_1
 
     job = analysis["job"]
     inputs = read_inputs([job.fit_convnet, job.fit_baseline], ["ConvNet", "Baseline"], report=analysis["report"])
@@ -199,28 +199,80 @@ def test_seed_table_only_for_the_seeds_presets(analysis):
         assert all(f"({m:.1f})</td>" in shown for m in row.mean)
 
 
-def test_without_a_report_the_table_is_computed_and_demo_prints_the_path(analysis, tmp_path, capsys):
+def _section_tables(page: str, section: str) -> list[dict]:
+    """The tables of one ``<section id=...>`` of the page, parsed: header cells and body rows of text cells."""
+    body = re.search(rf'<section id="{section}".*?</section>', page, re.S).group(0)
+    tables = []
+    for table in re.findall(r"<table[^>]*>(.*?)</table>", body, re.S):
+        head = [html.unescape(re.sub("<[^>]+>", "", c)).strip() for c in re.findall(r"<th[^>]*>(.*?)</th>", table)]
+        rows = [[html.unescape(re.sub("<[^>]+>", "", c)).strip() for c in re.findall(r"<td[^>]*>(.*?)</td>", row)]
+                for row in re.findall(r"<tr>(.*?)</tr>", table.split("</thead>")[-1], re.S)]
+        tables.append({"head": head, "rows": rows})
+    return tables
+
+
+def test_without_a_report_the_table_is_computed(analysis, tmp_path, capsys):
+    """The page computes the ROI table itself: its row of voxel counts, read from the table section's parsed
+    cells, is each ROI's stationary / all count of voxels.tsv, cell by cell under that ROI's column."""
     job = analysis["job"]
     assert main(["page", "--fit", str(job.fit_convnet), "--out", str(tmp_path / "P")]) == 0
     page = (tmp_path / "P" / "index.html").read_text()
-    report = (analysis["report"] / "table.md").read_text()
-    # the same ROI counts as the report's table (bootstrap sizes differ, the counted voxels do not)
-    counts = re.findall(r"\| voxels \(stationary / all\) \| ConvNet \|([^\n]*)", report)[0]
-    assert all(c.strip() in page for c in counts.split("|") if c.strip())
+    table = _section_tables(page, "table")[0]
+    rows = [r for r in table["rows"] if r[:2] == ["voxels (stationary / all)", job.fit_convnet.name]]  # no --labels
+    assert len(rows) == 1
+    voxels = read_voxels(job.fit_convnet / "voxels.tsv")
+    rois = table["head"][2:]
+    assert sorted(rois) == sorted({r["roi"] for r in voxels})
+    for roi, cell in zip(rois, rows[0][2:]):
+        inside = [r for r in voxels if r["roi"] == roi]
+        assert cell == f"{sum(r['stationary'] == 'true' for r in inside)} / {len(inside)}", roi
     assert main(["page", "--fit", str(job.fit_convnet), "--out", str(tmp_path / "P")]) == 2
     assert "already exists" in capsys.readouterr().err
     assert main(["page", "--fit", str(job.fit_convnet), "--figures", str(job.study), "--out", str(tmp_path / "Q")]) == 2
     assert "has no figures.json" in capsys.readouterr().err and not (tmp_path / "Q").exists()
 
 
+def test_demo_ends_by_printing_the_path_of_its_page(analysis, tmp_path, monkeypatch, capsys):
+    """``p2v demo``'s last line names the page it wrote: an absolute path to an existing index.html whose
+    sections are the page's. The steps before the page are replaced by copies of the tiny job's outputs (their
+    own tests run them); the page step is the real one."""
+    import shutil
+
+    from p2v.demo import run_demo
+
+    job = analysis["job"]
+    made = {"study": job.study, "fit_convnet": job.fit_convnet, "fit_baseline": job.fit_baseline,
+            "report": analysis["report"], "figures": analysis["figures"], "tuning": analysis["tuning"]}
+
+    def copy_of(name_of):
+        def step(*args, out, **kwargs):
+            source = made.get(name_of(Path(out)))
+            if source is not None:
+                shutil.copytree(source, out)
+            else:
+                Path(out).mkdir()  # a feature store the copied fits no longer read
+        return step
+
+    by_name = copy_of(lambda out: out.name)
+    for target in ("p2v.simulate.simulate_preset", "features.extract.extract_study", "p2v.fit.pipeline.fit_study",
+                   "encoding.report.write.write_report", "encoding.viz.fit_figures.write_figures", "p2v.tuning.run_tuning"):
+        monkeypatch.setattr(target, by_name)
+    paths = run_demo(out=tmp_path / "demo", preset="tiny")
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    prefix = "The analysis on one page (open it in a browser): "
+    assert last.startswith(prefix)
+    printed = Path(last[len(prefix):])
+    assert printed.is_absolute() and printed == (paths["page"] / "index.html").resolve() and printed.is_file()
+    ids = [attrs["id"] for tag, attrs in parse(printed.read_text(encoding="utf-8")).tags if tag == "section"]
+    assert ids == SECTIONS
+
+
 def test_in_a_real_browser(analysis, tmp_path):
     """Headless Chromium opens the page from file://: no console error, no request beyond file:/data:, every
     image decoded, the hover names the voxel under the mouse, and the screenshot is a picture."""
-    from headless import find_chromium, visit  # tests/headless.py
+    from headless import chromium_or_skip, visit  # tests/headless.py
 
-    executable = find_chromium()
-    if executable is None:
-        pytest.skip("chromium not found (apt-get install chromium; .ci/run installs it)")
+    executable = chromium_or_skip()
     rows = read_voxels(analysis["job"].fit_convnet / "voxels.tsv")
     fitted = [r for r in rows if r["stationary"] == "true"]
     best = max(fitted, key=lambda r: float(r["test_r"]))  # a voxel the page must know by its own data
@@ -232,3 +284,54 @@ def test_in_a_real_browser(analysis, tmp_path):
     shot = np.asarray(Image.open(io.BytesIO(result.screenshot)).convert("RGB"))
     assert shot.shape[:2] == (900, 1280)
     assert shot.std() > 20 and len(np.unique(shot.reshape(-1, 3), axis=0)) > 200
+
+
+def test_a_missing_browser_skips_for_a_user_and_fails_where_ci_requires_it(monkeypatch, tmp_path):
+    """tests/headless.py's chromium_or_skip with no chromium on PATH: a skip that says why, or, with
+    P2V_REQUIRE_BROWSER set (as .ci/run sets it), a failure. The outcomes are caught and compared, so that a
+    helper which skips where it should fail makes this test fail instead of skipping it."""
+    from headless import REQUIRE_BROWSER, chromium_or_skip
+
+    def outcome() -> tuple[str, str]:
+        try:
+            found = chromium_or_skip()
+        except pytest.skip.Exception as exc:
+            return "skip", str(exc)
+        except pytest.fail.Exception as exc:
+            return "fail", str(exc)
+        return "found", found
+
+    monkeypatch.setenv("PATH", str(tmp_path))  # an empty folder: no browser of any name
+    for unset in ("", "0"):
+        monkeypatch.setenv(REQUIRE_BROWSER, unset)
+        kind, said = outcome()
+        assert kind == "skip" and "chromium not found" in said
+    monkeypatch.setenv(REQUIRE_BROWSER, "1")
+    kind, said = outcome()
+    assert kind == "fail" and "P2V_REQUIRE_BROWSER is set" in said
+    (tmp_path / "chromium").write_text("#!/bin/sh\n")
+    (tmp_path / "chromium").chmod(0o755)
+    assert outcome() == ("found", str(tmp_path / "chromium"))
+
+
+def test_ci_fails_when_chromium_cannot_be_installed(tmp_path):
+    """.ci/run on a PATH without chromium whose apt-get fails: it exits non-zero and never reaches ``make test``
+    (the tools it needs besides are linked in; apt-get and make are stand-ins that record their calls)."""
+    import shutil
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    bin_ = tmp_path / "bin"
+    bin_.mkdir()
+    for tool in ("dirname", "env", "bash"):
+        (bin_ / tool).symlink_to(shutil.which(tool))
+    calls = tmp_path / "calls"
+    for tool, code in (("apt-get", 100), ("make", 0)):
+        (bin_ / tool).write_text(f'#!{shutil.which("bash")}\necho "{tool} $*" >> {calls}\nexit {code}\n')
+        (bin_ / tool).chmod(0o755)
+    done = subprocess.run([shutil.which("bash"), str(root / ".ci" / "run")], env={"PATH": str(bin_), "CI": "true"},
+                          capture_output=True, text=True, timeout=60)
+    assert done.returncode != 0, done.stdout + done.stderr
+    assert "chromium could not be installed" in done.stderr
+    recorded = calls.read_text().splitlines()
+    assert recorded and all(line.startswith("apt-get") for line in recorded)  # make test never ran

@@ -1,10 +1,12 @@
 """Variance partitioning recovers known shares: synthetic voxels driven by a known mixture of two spaces."""
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import pytest
 
-from encoding.partition import product_partition, r2, set_partition
+from encoding.model.partition import product_partition, r2, set_partition
 from encoding.ridge import BandedRidgeCV, RidgeCV
 from synthetic_fmri.generator import Design, simulate_study
 
@@ -75,15 +77,15 @@ def expected_ols_shared(study, p_a: int, p_b: int) -> np.ndarray:
     return -loss / study.responses_test.mean(0).var(0)
 
 
-def test_shared_variance_of_independent_spaces_is_the_finite_sample_bound():
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_shared_variance_of_independent_spaces_is_the_finite_sample_bound(seed):
     """Independent spaces share nothing, yet sub-models refitted without a space carry its signal as noise and
     estimate worse: the set partition's shared variance is negative by the estimation loss of
     :func:`expected_ols_shared`. OLS sub-models match it within 3 standard errors of the mean over voxels (voxels have
     independent weights: independent errors); ridge sub-models chosen by R^2, as ``p2v fit --partition set`` fits them,
-    lose less to estimation, so their mean lies between that bound and 0 (measured at seeds 1-3: OLS -0.168 / -0.157
-    / -0.148 against -0.147 / -0.151 / -0.145 derived, standard errors 0.009-0.012; R^2-chosen ridge -0.108 / -0.106
-    / -0.106, standard errors 0.008-0.009; r-chosen ridge -0.132 / -0.130 / -0.126)."""
-    study, A, B = mixture_study()
+    lose less to estimation, so their mean lies between that bound and 0. Run at seeds 1-3; ``bench/partition_truth.py``
+    prints the measured and derived means (docs/joint_model/partition_truth.md)."""
+    study, A, B = mixture_study(seed)
     Y_train, Y_test = study.responses_train.mean(0), study.responses_test.mean(0)
 
     def held_out_r2(X, **kw):
@@ -110,47 +112,100 @@ def _product_shares(m, Y_train, Y_test):
         return prod.unique[0] / prod.unique.sum(0), prod.joint
 
 
-@pytest.mark.parametrize("seed", [1, 2])
+def expected_share_and_sd(study, w, p_a: int, p_b: int) -> tuple[np.ndarray, np.ndarray]:
+    """Per voxel, the share a well-regularised ridge is expected to recover, and its sampling sd, from the
+    generator's truth alone (``w``, the voxel's ``snr``, the design's sizes and repeats), not from any fit.
+
+    In units of the unit-variance signal, the training mean carries noise ``tau^2 = 1 / (repeats_train snr^2)``.
+    For independent Gaussian features, the ridge of the Bayes-optimal penalty on a space holding a share ``w_k``
+    of the signal over ``p_k`` features shrinks that part by ``c_k = n w_k / (n w_k + p_k tau^2)`` and adds an
+    estimation error of variance ``c_k^2 tau^2 p_k / n`` per image, which the product measure subtracts: the part's
+    expected product-measure R^2 is ``c_k w_k`` (its prediction is on the right scale, slope 1, as the calibration
+    makes it), so the expected share is ``c_a w / (c_a w + c_b (1 - w))``: biased toward the space of fewer
+    features, by an amount the truth fixes. Its sd: the training side, ``2 delta_k . beta_k`` of each part's
+    numerator with ``delta_k`` the weight error (variance ``c_k^2 tau^2 (w_k + p_k var_y / n_test) / n``), through
+    the ratio; and the test side, :func:`share_sd_of_the_test_set` at the true SNR. Left out: the coarse choice of
+    the penalty (10 candidate weightings, not the optimum) and the random design's effect on the shrinkage, both of
+    which add error: ``bench/partition_truth.py`` prints the ratio of the errors to this sd.
+    """
+    design = study.metadata["design"]
+    n, n_test = design["n_train"], design["n_test"]
+    snr = np.asarray(study.truth["snr"], dtype=np.float64)
+    tau2 = 1 / (design["repeats_train"] * snr ** 2)
+    test_noise = 1 / (design["repeats_test"] * snr ** 2)
+    parts = []
+    for share, p in ((w, p_a), (1 - w, p_b)):
+        c = n * share / (n * share + p * tau2)
+        parts.append((c * share, 4 * c ** 2 * tau2 * (share + p * (1 + test_noise) / n_test) / n))
+    (u_a, var_a), (u_b, var_b) = parts
+    total = u_a + u_b
+    train_sd = np.sqrt(u_b ** 2 * var_a + u_a ** 2 * var_b) / total ** 2
+    test_sd = share_sd_of_the_test_set(n_test, w, test_noise)
+    return u_a / total, np.sqrt(train_sd ** 2 + test_sd ** 2)
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
 def test_partition_recovers_the_shares_at_fmri_like_snr(seed):
     """The mixture study at the ``small`` preset's SNR (0.15-1.2 per ROI, 2 training and 12 test repeats), on the
-    voxels whose joint R^2 > 0.05. Tolerance, per voxel a share's sampling sd from both sides:
+    voxels whose joint R^2 > 0.05, judged against what the generator's truth predicts
+    (:func:`expected_share_and_sd`), so that neither the bias nor the spread is excused by the estimator's own
+    behaviour:
 
-    * the test set (:func:`share_sd_of_the_test_set`): the sample correlation of the two true parts over n test images
-      and the test noise of the repeat mean;
-    * the training set: the two training presentations fitted alone are two independent noise draws, each with
-      twice the noise variance of their mean; with the error variance proportional to the noise variance, the
-      mean's share has sd ``sqrt(pi/2) |s_1 - s_2| / 2`` in expectation (shares clipped to [0, 1]).
+    * bias: the mean error against the truth is the derived bias (toward the space of fewer features) within 3
+      standard errors of a mean (the derived sds over the voxels, independent voxels);
+    * spread: a voxel's error is ~ N(derived bias, sd_v^2), so the mean |error - derived bias| is at most
+      ``sqrt(2/pi) mean(sd_v)`` plus 3 of its standard errors;
+    * power: the mean |error| is below the constant guess 0.5's by 3 standard errors.
 
-    A voxel's error is then ~ N(bias, sd_v^2): the mean |error - bias| is at most ``sqrt(2/pi) mean(sd_v)`` plus 3
-    of its standard errors. The bias itself (measured at seeds 1-5: +0.025 to +0.052, toward gabor, the space
-    with fewer features) is reported in docs/joint_model.md, not excused here. And the shares beat knowing
-    nothing: mean |error| below the constant guess 0.5's by 3 standard errors. (Measured at seeds 1-5: centred
-    mean |error| 0.097 / 0.123 / 0.096 / 0.100 / 0.098 against 0.125 / 0.125 / 0.118 / 0.116 / 0.138; the test
-    side alone would allow ~0.05.)"""
+    Three seeds; the measured numbers are printed by ``bench/partition_truth.py`` (docs/joint_model/partition_truth.md).
+    """
+    r = recovered_shares(seed)
+    assert r.share.size >= 0.75 * r.n_voxels
+    err = r.share - r.expected
+    assert abs(err.mean()) <= r.bias_bound
+    assert np.abs(err).mean() <= r.tolerance
+    guess = np.abs(0.5 - r.w)
+    assert np.abs(r.share - r.w).mean() <= guess.mean() - 3 * guess.std(ddof=1) / np.sqrt(r.share.size)
+
+
+@dataclass
+class Recovery:
+    """The fMRI-like mixture study's recovered shares on the voxels whose joint R^2 > 0.05, beside the truth ``w``
+    and what :func:`expected_share_and_sd` derives from it."""
+
+    share: np.ndarray
+    w: np.ndarray
+    expected: np.ndarray
+    sd: np.ndarray
+    n_voxels: int  # before the joint R^2 cut
+
+    @property
+    def bias_bound(self) -> float:
+        """3 standard errors of a mean error over the voxels (independent voxels, the derived sds)."""
+        return 3 * np.sqrt((self.sd ** 2).mean() / self.sd.size)
+
+    @property
+    def tolerance(self) -> float:
+        """The mean |error - derived bias| allowed: ``sqrt(2/pi) mean(sd_v)``, the mean |N(0, sd_v^2)|, plus 3 of its
+        standard errors."""
+        n = self.sd.size
+        return np.sqrt(2 / np.pi) * self.sd.mean() + 3 * np.sqrt((1 - 2 / np.pi) * (self.sd ** 2).mean() / n)
+
+
+def recovered_shares(seed: int) -> Recovery:
+    """BandedRidgeCV + product partition on the fMRI-like mixture study at ``seed`` (shared with the bench)."""
     m = _mixture_study(seed, fmri_like=True)
     study = m.study
     w = np.asarray(study.truth["mixture_share"], dtype=np.float64)
-    R_train, R_test = study.responses_train, study.responses_test
-    share, joint = _product_shares(m, R_train.mean(0), R_test.mean(0))
-    halves = [np.clip(np.nan_to_num(_product_shares(m, R_train[i], R_test.mean(0))[0], nan=0.5), 0, 1)
-              for i in range(2)]
+    share, joint = _product_shares(m, study.responses_train.mean(0), study.responses_test.mean(0))
+    expected, sd = expected_share_and_sd(study, w, m.spaces["gabor"].shape[1], m.spaces["conv1"].shape[1])
     keep = joint > 0.05
-    assert keep.sum() >= 0.75 * keep.size
-    sd = np.sqrt(share_sd_of_the_test_set(study, w) ** 2 + (np.sqrt(np.pi / 2) * np.abs(halves[0] - halves[1]) / 2) ** 2)[keep]
-    err = (share - w)[keep]
-    centred = np.abs(err - err.mean())
-    assert centred.mean() <= np.sqrt(2 / np.pi) * sd.mean() + 3 * np.sqrt((1 - 2 / np.pi) * (sd**2).mean() / sd.size)
-    guess = np.abs(0.5 - w[keep])
-    assert np.abs(err).mean() <= guess.mean() - 3 * guess.std(ddof=1) / np.sqrt(guess.size)
+    return Recovery(share[keep], w[keep], expected[keep], sd[keep], keep.size)
 
 
-def share_sd_of_the_test_set(study, w) -> np.ndarray:
+def share_sd_of_the_test_set(n: int, w, test_noise) -> np.ndarray:
     """Per voxel, the test set's sampling sd of a share ``w``: ``sd^2 = (1 - 2w)^2 w(1 - w) / n + 4 w(1 - w)
-    sigma^2 / (n var_s)`` (the sample correlation of the two true parts over the n test images, sd 1/sqrt(n), moves
-    the share by (1 - 2w) sqrt(w(1 - w)) corr; the test noise sigma^2 of the repeat mean against the signal variance
-    var_s, both estimated from the test repeats)."""
-    R = study.responses_test
-    n = R.shape[1]
-    noise = R.var(0, ddof=1).mean(0) / R.shape[0]
-    var_s = np.clip(R.mean(0).var(0) - noise, 1e-12, None)
-    return np.sqrt((1 - 2 * w) ** 2 * w * (1 - w) / n + 4 * w * (1 - w) * noise / (n * var_s))
+    sigma^2 / n`` (the sample correlation of the two true parts over the n test images, sd 1/sqrt(n), moves the
+    share by (1 - 2w) sqrt(w(1 - w)) corr; the test noise ``sigma^2`` of the repeat mean, in units of the
+    unit-variance signal, ``1 / (repeats_test snr^2)`` from the truth)."""
+    return np.sqrt((1 - 2 * w) ** 2 * w * (1 - w) / n + 4 * w * (1 - w) * test_noise / n)

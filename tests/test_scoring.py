@@ -7,7 +7,8 @@ from sklearn.linear_model import Ridge
 from sklearn.metrics import r2_score
 from sklearn.model_selection import KFold
 
-from encoding.ridge import BandedRidgeCV, RidgeCV, most_regularised, select_alphas
+from encoding.ridge import BandedRidgeCV, RidgeCV
+from encoding.ridge.scores import most_regularised, select_alphas
 from encoding.stats import pearson_r
 
 # float64, condition numbers (s_max + alpha) / alpha <= 1 + n p / 1 ~ 4e3 for the grid below, sums of <= 80
@@ -51,14 +52,47 @@ def test_ridgecv_scores_and_choice_match_sklearn(scoring, solver):
     assert shared.alpha_ == ALPHAS[brute.mean(1).argmax()]
 
 
-def test_r2_sees_the_scale_r_does_not():
-    """Weak voxels: R^2 picks more shrinkage than r at some voxel, and its CV R^2 is never below r's choice's."""
-    X, Y = problem(seed=1)
+def weak_voxels(seed: int, n=80, p=50, V=60, n_new=4000):
+    """``problem``'s kind of data with weaker signals (weights sd 0.02-0.12 per voxel, unit noise), and the same
+    model's noise-free responses on ``n_new`` new images: the population each fit is judged on."""
+    rng = np.random.default_rng(seed)
+    scale = rng.uniform(0.5, 2, p)
+    W = rng.standard_normal((p, V)) * rng.uniform(0.02, 0.12, V)
+    X = rng.standard_normal((n, p)) * scale + 3.0
+    X_new = rng.standard_normal((n_new, p)) * scale + 3.0
+    return X, X @ W + rng.standard_normal((n, V)) + 1.0, X_new, X_new @ W
+
+
+def expected_r2(signal: np.ndarray, pred: np.ndarray, noise_var: float = 1.0) -> np.ndarray:
+    """Per voxel, the held-out R^2 a fit has in expectation over new noise: responses ``signal + e``, ``e`` of the
+    generator's known variance, so no test noise is drawn (mean-corrected, as the test set's R^2 is)."""
+    s, q = signal - signal.mean(0), pred - pred.mean(0)
+    return 1 - (((s - q) ** 2).mean(0) + noise_var) / (s.var(0) + noise_var)
+
+
+def held_out_slope(signal: np.ndarray, pred: np.ndarray) -> np.ndarray:
+    """Per voxel, the least-squares slope of the noise-free responses on the prediction."""
+    s, q = signal - signal.mean(0), pred - pred.mean(0)
+    return (s * q).mean(0) / (q * q).mean(0)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_r2_sees_the_scale_r_does_not(seed):
+    """Weak voxels: the alphas chosen by CV R^2 predict new data better than those chosen by r, which cannot see
+    that its least-shrunk near-ties spread the predictions too wide. Judged on new images of the same model (its
+    expected R^2 over new noise), not on the CV score that made the choice; the paired difference over 60
+    independent voxels must exceed 3 of its standard errors, at each of three seeds; and the R^2 choice's
+    predictions have the better scale."""
+    X, Y, X_new, signal = weak_voxels(seed)
     by_r = RidgeCV(alphas=ALPHAS, alpha_per_voxel=True, scoring="r").fit(X, Y)
     by_r2 = RidgeCV(alphas=ALPHAS, alpha_per_voxel=True, scoring="r2").fit(X, Y)
-    assert np.any(by_r2.alpha_ > by_r.alpha_)
-    V = Y.shape[1]
-    assert np.all(by_r2.cv_scores_ >= by_r2.cv_scores_all_[by_r.alpha_index_, np.arange(V)])
+    gain = expected_r2(signal, by_r2.predict(X_new)) - expected_r2(signal, by_r.predict(X_new))
+    assert gain.mean() > 3 * gain.std(ddof=1) / np.sqrt(gain.size)
+    # the scale itself: on the new images the slope of the signal on the prediction (1: the right spread) is
+    # nearer 1, in log, for the R^2 choice (paired over voxels, 2 standard errors)
+    miss = [np.abs(np.log(np.clip(held_out_slope(signal, m.predict(X_new)), 1e-3, None))) for m in (by_r, by_r2)]
+    nearer = miss[0] - miss[1]
+    assert nearer.mean() > 2 * nearer.std(ddof=1) / np.sqrt(nearer.size)
 
 
 def test_ties_go_to_the_more_regularised_choice():
