@@ -1,4 +1,8 @@
-"""Egomotion pretraining throughput: pairs/s, FLOPs per pair, share of the matmul rate.
+"""Egomotion and SFA pretraining throughput: pairs/s, FLOPs per pair, share of the matmul rate.
+
+The SFA (contrastive slowness, m=10) step is timed beside egomotion's at every precision, the two sides
+alternating and the best of ``--rounds`` kept (issue 39: SFA should not be slower per pair: its BCNN sees the
+same 2 x 125 digits and has no TCNN).
 
 One digit pretraining step is the seed's: both images of 125 pairs through the
 BCNN as one batch, the TCNN ``F1000-D-Op`` on the joined features, the three
@@ -14,7 +18,7 @@ Each precision this machine offers is timed in the same process:
 autocast (forced where the CPU has no native bf16: emulated, so only a few
 steps are timed there). The matmul rate of each dtype is measured in the same
 run (``bench.common.matmul_rate``); the share is achieved FLOP/s over it.
-The fast path the package picks (``encoding.hardware.fast_path``) is marked.
+The fast path the package picks (``encoding.base.hardware.fast_path``) is marked.
 
 Run: ``python bench/bench_egomotion.py [--iterations 60] [--batch 125]``.
 """
@@ -31,12 +35,12 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.common import Check, cpu_model, matmul_rate, summary_line  # noqa: E402
-from encoding.hardware import FastPath, capabilities, fast_path  # noqa: E402
-from features.egomotion.camera import sample_camera_pairs  # noqa: E402
+from encoding.base.hardware import FastPath, capabilities, fast_path  # noqa: E402
+from features.egomotion.natural_pairs import sample_camera_pairs  # noqa: E402
 from features.egomotion.losses import egomotion_loss  # noqa: E402
-from features.egomotion.mnist import load_digit_data  # noqa: E402
+from features.egomotion.digits_data import load_digit_data  # noqa: E402
 from features.egomotion.networks import digit_siamese, natural_siamese, normalize_digits, normalize_rgb  # noqa: E402
-from features.egomotion.pairs import sample_digit_pairs  # noqa: E402
+from features.egomotion.digits_pairs import sample_digit_pairs  # noqa: E402
 from features.egomotion.train import Loop, autocast, pretrain_digits, pretrain_natural, to_memory_format  # noqa: E402
 
 TARGET_SHARE = 0.35  # issue 15: the digit step at >= 35% of the matmul rate in the dtype used
@@ -75,6 +79,7 @@ def main(argv=None) -> int:
     p.add_argument("--iterations", type=int, default=60, help="timed digit iterations per precision")
     p.add_argument("--batch", type=int, default=125, help="digit pairs per iteration (the seed's 125)")
     p.add_argument("--emulated-iterations", type=int, default=3, help="iterations where bf16 is emulated")
+    p.add_argument("--rounds", type=int, default=2, help="timings per side and precision, best kept (default 2)")
     p.add_argument("--natural-iterations", type=int, default=10)
     p.add_argument("--natural-batch", type=int, default=16)
     p.add_argument("--crop", type=int, default=99)
@@ -105,25 +110,35 @@ def main(argv=None) -> int:
     print(f"digit step: {per_pair / 1e9:.3f} GFLOP per pair forward + backward ({flops_digit / 1e9:.1f} per step of {a.batch})")
 
     checks, rows = [], []
+    print(f"  (each side best of {a.rounds}, egomotion and SFA m=10 alternating in this process)")
     for label, path, native in precisions():
         n = a.iterations if native else a.emulated_iterations
-        sec = timed_pretrain(lambda it: pretrain_digits(images, "egomotion", iterations=it, batch_size=a.batch,
-                                                        precision=path, loop=Loop(progress=False)), n)
-        pairs_s = a.batch / sec
+        best = {"egomotion": 0.0, "sfa": 0.0}
+        for _ in range(a.rounds if native else 1):  # alternate the two sides: a shared host drifts within minutes
+            for method, margin in (("egomotion", None), ("sfa", 10.0)):
+                sec = timed_pretrain(lambda it: pretrain_digits(images, method, margin=margin, iterations=it,
+                                                                batch_size=a.batch, precision=path,
+                                                                loop=Loop(progress=False)), n)
+                best[method] = max(best[method], a.batch / sec)
+        pairs_s = best["egomotion"]
         share = per_pair * pairs_s / rates[path.dtype]
         is_fast = (path.dtype, path.channels_last) == (chosen.dtype, chosen.channels_last)
         mark = " <- fast path" if is_fast else ""
         rows.append((is_fast, pairs_s))
-        print(f"  digits {label:<26} {pairs_s:8.1f} pairs/s  {per_pair * pairs_s / 1e9:6.1f} GFLOP/s  "
+        print(f"  digits {label:<26} egomotion {pairs_s:7.1f} pairs/s  {per_pair * pairs_s / 1e9:6.1f} GFLOP/s  "
               f"{100 * share:5.1f}% of the {path.dtype} matmul rate{'' if native else ' (emulated)'}{mark}"
               f"  -> 5M pairs in {5e6 / pairs_s / 3600:.1f} h")
+        print(f"  digits {label:<26} SFA m=10  {best['sfa']:7.1f} pairs/s  ({best['sfa'] / pairs_s:.2f}x egomotion's)"
+              f"  -> 1M pairs in {1e6 / best['sfa'] / 3600:.1f} h")
         if mark:
             checks.append(Check(f"digit step share of {path.dtype} matmul rate", share, TARGET_SHARE, fmt=".2f"))
+            checks.append(Check("SFA m=10 pairs/s over egomotion's (fast path)", best["sfa"] / pairs_s, 1.0,
+                                fmt=".2f"))
     fast_rate = next(rate for is_fast, rate in rows if is_fast)
     best = max(rate for _, rate in rows)
     checks.append(Check("fast path pairs/s over the fastest measured", fast_rate / best, 0.95, fmt=".2f"))
 
-    from features.egomotion.natural import load_natural_images
+    from features.egomotion.natural_data import load_natural_images
 
     photos = load_natural_images(64, 128, 0).images
     t_photos = torch.from_numpy(np.ascontiguousarray(photos)).permute(0, 3, 1, 2).contiguous()

@@ -37,7 +37,7 @@ from sklearn.model_selection import KFold
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench.common import Check, cpu_model, matmul_rate, measure, mib, summary_line  # noqa: E402
 from encoding.ridge import RidgeCV, default_alphas, kfold_splits  # noqa: E402
-from encoding.ridge.kernels import _gram_blocks  # noqa: E402
+from encoding.ridge.kernels import gram_blocks  # noqa: E402
 from encoding.stats import pearson_r  # noqa: E402
 
 N_TRAIN, N_TEST, N_FOLDS = 1260, 126, 5
@@ -66,19 +66,19 @@ class Outcome:
     flops: float = float("nan")
 
 
-def make_data(p: int, V: int, seed: int = 0) -> Data:
+def make_data(p: int, V: int, seed: int = 0, n_train: int = N_TRAIN, n_test: int = N_TEST) -> Data:
     """Correlated features (64 shared factors + private noise); voxels read 8
     directions of feature space with gains from 0.05 to 1 (log-uniform) in unit noise."""
     rng = np.random.default_rng(seed)
-    n = N_TRAIN + N_TEST
+    n = n_train + n_test
     X = rng.standard_normal((n, 64), dtype=np.float32) @ (rng.standard_normal((64, p), dtype=np.float32) / 8)
     X += rng.standard_normal((n, p), dtype=np.float32)
     S = X @ (rng.standard_normal((p, 8), dtype=np.float32) / np.sqrt(p))
-    S /= S[:N_TRAIN].std(0)
+    S /= S[:n_train].std(0)
     gain = np.exp(rng.uniform(np.log(0.05), 0.0, V)).astype(np.float32)
     Y = (S @ rng.standard_normal((8, V), dtype=np.float32)) * (gain / np.sqrt(8))
     Y += rng.standard_normal((n, V), dtype=np.float32)
-    return Data(X[:N_TRAIN], X[N_TRAIN:], Y[:N_TRAIN], Y[N_TRAIN:])
+    return Data(X[:n_train], X[n_train:], Y[:n_train], Y[n_train:])
 
 
 def grid_index(alphas, grid) -> np.ndarray:
@@ -134,7 +134,7 @@ def matmul_flops(p: int, V: int, components: list[int], per_voxel: bool) -> floa
     counted); fold f computes ``components[f]`` (K) alpha components."""
     n = N_TRAIN
     # the kernel's block upper triangle (encoding.ridge._add_gram), not the full n x n product
-    kernel = sum(2.0 * (b - a) * (n - a) * p for a, b in _gram_blocks(n))
+    kernel = sum(2.0 * (b - a) * (n - a) * p for a, b in gram_blocks(n))
     folds = 0.0
     for (train, test), K in zip(kfold_splits(n, N_FOLDS), components):
         n_tr, m = len(train), len(test)
