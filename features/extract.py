@@ -341,7 +341,7 @@ def compute_features(
     return result
 
 
-def check_extraction_request(out: Path, dtype: str, batch_size: int, force: bool) -> None:
+def _check_extraction_request(out: Path, dtype: str, batch_size: int, force: bool) -> None:
     """What can be refused before a network is built or an image read."""
     if dtype not in DTYPES:
         raise InputError(f"dtype {dtype!r} is not one of {', '.join(DTYPES)}")
@@ -378,7 +378,7 @@ def extract_study(
     from encoding.study import Study, load_study
 
     out = Path(out)
-    check_extraction_request(out, dtype, batch_size, force)
+    _check_extraction_request(out, dtype, batch_size, force)
     if not isinstance(study, Study):
         study = load_study(study)
     extra = {"study": {"name": study.name, "path": str(Path(study.path).resolve()) if study.path else None}}

@@ -37,7 +37,7 @@ def uint8_images_to_lightness(images, size: tuple, device="cpu") -> torch.Tensor
     return uint8_lightness(resize_like_pil(x[:, None] if x.ndim == 3 else x.permute(0, 3, 1, 2), size))
 
 
-def lanczos_matrix(n_in: int, n_out: int) -> np.ndarray:
+def _lanczos_matrix(n_in: int, n_out: int) -> np.ndarray:
     """(n_out, n_in) resampling weights of PIL's Lanczos (a = 3) resize along one axis.
 
     The same support (widened by the reduction factor), pixel-centre alignment
@@ -84,7 +84,7 @@ def resize_like_pil(images: torch.Tensor, size: tuple) -> torch.Tensor:
     one = float(1 << 22)
     for axis, n_out in ((3, size[1]), (2, size[0])):
         if x.shape[axis] != n_out:
-            weights = lanczos_matrix(x.shape[axis], n_out) * one
+            weights = _lanczos_matrix(x.shape[axis], n_out) * one
             fixed = torch.as_tensor(np.trunc(weights + np.where(weights < 0, -0.5, 0.5)), device=x.device)
             x = x @ fixed.T if axis == 3 else fixed @ x
             x = torch.floor_((x + one / 2) / one).clamp_(0, 255)

@@ -163,7 +163,7 @@ def background(name: str, image: np.ndarray, regions, weight: float, scale=(0.55
     return Source(name, (Photo(name, block_mean_pyramid(_planes(image)), tuple(regions)),), weight, scale)
 
 
-def cutout(name: str, image: np.ndarray, mask: np.ndarray, regions, feather: float | None = None) -> Photo:
+def _cutout(name: str, image: np.ndarray, mask: np.ndarray, regions, feather: float | None = None) -> Photo:
     """Crop ``image`` to ``mask``'s bounding box, with a feathered alpha (soft edge, like a real matte).
 
     Region boxes move into the cut-out's coordinates; a region without a box is the whole cut-out.
@@ -310,10 +310,10 @@ def _horse_colour(mask: np.ndarray) -> np.ndarray:
 
 
 def _source(name, image, mask, regions, weight, scale, feather=None) -> Source:
-    return Source(name, (cutout(name, image, mask, regions, feather),), weight, scale)
+    return Source(name, (_cutout(name, image, mask, regions, feather),), weight, scale)
 
 
-def load_objects(raw: dict[str, np.ndarray]) -> tuple[Source, ...]:
+def _load_objects(raw: dict[str, np.ndarray]) -> tuple[Source, ...]:
     """The cut-outs pasted onto backgrounds; weights set the categories' base rates.
 
     Each entry: name, photo, mask, regions (boxes in the photo's pixels), weight,
@@ -321,9 +321,9 @@ def load_objects(raw: dict[str, np.ndarray]) -> tuple[Source, ...]:
     """
     lfw = raw["lfw"][:100]  # lfw_subset: the first 100 are faces, the rest are not
     oval = _ellipse((25, 25), 12.0, 12.0, 12.5, 10.5)
-    faces = tuple(cutout(f"lfw_face_{i}", lfw[i], oval, [thing("face")], feather=0.8) for i in range(len(lfw)))
+    faces = tuple(_cutout(f"lfw_face_{i}", lfw[i], oval, [thing("face")], feather=0.8) for i in range(len(lfw)))
     coin_masks = _coin_masks(raw["coins"])
-    coins = tuple(cutout(f"coin_{k}", raw["coins"], m, [thing("object")]) for k, m in enumerate(coin_masks))
+    coins = tuple(_cutout(f"coin_{k}", raw["coins"], m, [thing("object")]) for k, m in enumerate(coin_masks))
     a, h, cam, cof, china, cat = (raw[k] for k in ("astronaut", "hopper", "camera", "coffee", "china", "chelsea"))
     horse = ~raw["horse"]  # skimage's horse is True on the background
     present, logo, rocket, page, text = (raw[k] for k in ("present", "logo", "rocket", "page", "text"))
@@ -354,7 +354,7 @@ def load_objects(raw: dict[str, np.ndarray]) -> tuple[Source, ...]:
     )
 
 
-def load_backgrounds(raw: dict[str, np.ndarray]) -> tuple[Source, ...]:
+def _load_backgrounds(raw: dict[str, np.ndarray]) -> tuple[Source, ...]:
     """Scene and texture photos that fill the frame; weights set the categories' base rates."""
     texture = (0.3, 0.8)  # textures look alike at any crop, so they may be cropped closer
     return (
@@ -409,4 +409,4 @@ def load_backgrounds(raw: dict[str, np.ndarray]) -> tuple[Source, ...]:
 def load_library() -> PhotoLibrary:
     """Load and prepare every source photo, once per process (a few seconds)."""
     raw = load_raw_photos()
-    return PhotoLibrary(backgrounds=load_backgrounds(raw), objects=load_objects(raw))
+    return PhotoLibrary(backgrounds=_load_backgrounds(raw), objects=_load_objects(raw))

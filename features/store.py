@@ -158,7 +158,7 @@ def describe_weights(weights: Mapping | None) -> str:
     return str(kind)
 
 
-def fingerprint_differences(stored: Mapping, wanted: Mapping) -> list[str]:
+def _fingerprint_differences(stored: Mapping, wanted: Mapping) -> list[str]:
     """One phrase per field in which two fingerprints differ, e.g. ``weights (store: ...; now: ...)``."""
     out = []
     for field in FINGERPRINT_FIELDS:
@@ -191,7 +191,7 @@ def check_existing(out: str | Path, wanted: Mapping, force: bool = False) -> Fea
     if not out.is_dir() or not (out / MANIFEST).is_file():
         raise InputError("exists and is not a feature store; pass --force to replace it", out)
     store = open_store(out)
-    diffs = fingerprint_differences(fingerprint(store.manifest), wanted)
+    diffs = _fingerprint_differences(fingerprint(store.manifest), wanted)
     if not diffs:
         return store
     raise InputError(f"was extracted with a different {'; '.join(diffs)}; pass --force to rebuild", out)
@@ -299,7 +299,7 @@ class StoreWriter:
         except InputError as exc:
             old, why = None, str(exc)
         if old is not None:
-            diffs = fingerprint_differences(fingerprint(old), fingerprint(manifest))
+            diffs = _fingerprint_differences(fingerprint(old), fingerprint(manifest))
             if diffs:
                 why = f"it was made with a different {'; '.join(diffs)}"
             elif normalise({k: v["shape"] for k, v in old["spaces"].items()}) != normalise(

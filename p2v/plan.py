@@ -162,10 +162,10 @@ def load_plan(path: str | Path) -> SweepPlan:
         raw = tomllib.loads(file.read_text())
     except tomllib.TOMLDecodeError as exc:
         raise InputError(f"is not valid TOML ({exc})", file) from None
-    return plan_from_dict(raw, file)
+    return _plan_from_dict(raw, file)
 
 
-def plan_from_dict(raw: dict, file: Path | None = None) -> SweepPlan:
+def _plan_from_dict(raw: dict, file: Path | None = None) -> SweepPlan:
     """A :class:`SweepPlan` from the plan's parsed TOML (see docs/scale_out.md)."""
     where = file if file is not None else Path("<plan>")
     base = where.parent if file is not None else Path.cwd()
@@ -279,7 +279,7 @@ def _digest(value) -> str:
     return hashlib.sha256(json.dumps(value, sort_keys=True, default=str).encode()).hexdigest()
 
 
-def study_identity(study: Path) -> dict:
+def _study_identity(study: Path) -> dict:
     """The study's files by size and modification time: a changed or replaced study is a new one."""
     if not (study / "study.json").is_file():
         raise InputError("is not a study directory (study.json is missing)", study)
@@ -295,7 +295,7 @@ def unit_fingerprint(plan: SweepPlan, unit: Unit) -> str:
 
     The device is left out: moving a sweep to a GPU does not make its finished units stale.
     """
-    value = {"kind": unit.kind, "study": study_identity(unit.subject.study)}
+    value = {"kind": unit.kind, "study": _study_identity(unit.subject.study)}
     if unit.kind == "extract":
         value["model"] = {k: v for k, v in asdict(unit.spec).items() if k not in ("name", "batch_size")}
     else:

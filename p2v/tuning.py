@@ -64,7 +64,7 @@ class VoxelModels:
     refit_test_r: np.ndarray  # (v,) test r of the refitted model (should equal the fit's)
 
 
-def refit_voxels(X_train, Y_train, X_test, Y_test, alpha: float, device: str = "cpu") -> dict:
+def _refit_voxels(X_train, Y_train, X_test, Y_test, alpha: float, device: str = "cpu") -> dict:
     """Ridge at one fixed ``alpha``; the fields of :class:`VoxelModels` and the refit's test r (v,)."""
     from encoding.ridge import RidgeCV
     from encoding.stats import pearson_r
@@ -98,7 +98,7 @@ class TuningResult:
     notes: list[str] = field(default_factory=list)
 
 
-def choose_voxels(fit: FitDirectory, voxels: Sequence[int] | None, rois: list[str] | None) -> np.ndarray:
+def _choose_voxels(fit: FitDirectory, voxels: Sequence[int] | None, rois: list[str] | None) -> np.ndarray:
     """``voxels`` checked, or the best significant voxel (by test r) of each ROI in study order."""
     fitted = fit.stationary & (fit.best_space != "")
     if voxels is not None:
@@ -176,12 +176,12 @@ def fit_voxel_models(fit_dir: FitDirectory, study, chosen: np.ndarray, store_of:
             v = chosen[sub]
             Y_train = np.asarray(study.responses_train[:, :, v], dtype=np.float32).mean(0)
             Y_test = np.asarray(study.responses_test[:, :, v], dtype=np.float32).mean(0)
-            fitted = refit_voxels(X[:n_train], Y_train, X[n_train:], Y_test, float(alpha), device)
+            fitted = _refit_voxels(X[:n_train], Y_train, X[n_train:], Y_test, float(alpha), device)
             groups.append(VoxelModels(space=space, columns=sub, alpha=np.full(len(sub), alpha), **fitted))
     return groups
 
 
-def stream_extremes(coll, streams: list[StreamSource], groups: list[VoxelModels], state: Extremes, start: int,
+def _stream_extremes(coll, streams: list[StreamSource], groups: list[VoxelModels], state: Extremes, start: int,
                     batch_size: int, chunk_size: int, checkpoint, device: str = "cpu") -> Extremes:
     """Predict every voxel's response to images ``start..`` of ``coll``, batch by batch, keeping the extremes.
 
@@ -260,23 +260,23 @@ def run_tuning(
     """
     t0 = time.perf_counter()
     out = Path(out)
-    fit_dir, study = check_tuning_inputs(fit, out, k, batch_size, chunk_size, force)
-    chosen = choose_voxels(fit_dir, voxels, study_rois(fit_dir) or study.rois)
+    fit_dir, study = _check_tuning_inputs(fit, out, k, batch_size, chunk_size, force)
+    chosen = _choose_voxels(fit_dir, voxels, study_rois(fit_dir) or study.rois)
     size = tuple(int(s) for s in study.stimuli_train.shape[1:3])
     coll = open_collection(collection, n_images, size, seed)
     notes: list[str] = []
     store_of = {space: Path(entry["path"]) for entry in fit_dir.meta.get("stores", []) for space in entry.get("spaces", [])}
 
     groups = fit_voxel_models(fit_dir, study, chosen, store_of, device)
-    refit_r = refit_agreement(groups, fit_dir.test_r[chosen], notes)
-    streams = rebuild_streams(groups, store_of, study, coll, device, notes)
+    refit_r = _refit_agreement(groups, fit_dir.test_r[chosen], notes)
+    streams = _rebuild_streams(groups, store_of, study, coll, device, notes)
     config = {"fit": str(fit_dir.path.resolve()), "collection": coll.describe(), "voxels": chosen.tolist(), "k": int(k),
               "batch_size": int(batch_size), "models_sha256": _models_sha256(groups)}
     ckpt = _checkpoint_dir(out)
-    state, next_image = resume_or_start(ckpt, config, len(chosen), k, coll.n)
+    state, next_image = _resume_or_start(ckpt, config, len(chosen), k, coll.n)
 
     t_stream = time.perf_counter()
-    state = stream_extremes(coll, streams, groups, state, next_image, batch_size, chunk_size,
+    state = _stream_extremes(coll, streams, groups, state, next_image, batch_size, chunk_size,
                             lambda st, stop: _save_checkpoint(ckpt, config, st, stop), device)
     seconds_stream = time.perf_counter() - t_stream
     _save_checkpoint(ckpt, config, state, coll.n)
@@ -292,7 +292,7 @@ def run_tuning(
     return result
 
 
-def check_tuning_inputs(fit, out: Path, k: int, batch_size: int, chunk_size: int, force: bool):
+def _check_tuning_inputs(fit, out: Path, k: int, batch_size: int, chunk_size: int, force: bool):
     """The fit directory and its study, checked before any model is refitted."""
     from encoding.study import load_study
 
@@ -309,7 +309,7 @@ def check_tuning_inputs(fit, out: Path, k: int, batch_size: int, chunk_size: int
     return fit_dir, study
 
 
-def refit_agreement(groups: list[VoxelModels], fit_test_r: np.ndarray, notes: list[str]) -> np.ndarray:
+def _refit_agreement(groups: list[VoxelModels], fit_test_r: np.ndarray, notes: list[str]) -> np.ndarray:
     """The refitted models' test r (chosen voxels' order); a note where it strays from the fit's."""
     refit_r = np.empty(len(fit_test_r))
     for g in groups:
@@ -321,7 +321,7 @@ def refit_agreement(groups: list[VoxelModels], fit_test_r: np.ndarray, notes: li
     return refit_r
 
 
-def rebuild_streams(groups: list[VoxelModels], store_of: dict[str, Path], study, coll, device: str,
+def _rebuild_streams(groups: list[VoxelModels], store_of: dict[str, Path], study, coll, device: str,
                     notes: list[str]) -> list[StreamSource]:
     """The extractor of every store the models read, rebuilt and checked against the store's first rows."""
     from features.store import open_store
@@ -348,7 +348,7 @@ def _models_sha256(groups: list[VoxelModels]) -> str:
     return digest.hexdigest()
 
 
-def resume_or_start(ckpt: Path, config: dict, n_voxels: int, k: int, n_images: int) -> tuple[Extremes, int]:
+def _resume_or_start(ckpt: Path, config: dict, n_voxels: int, k: int, n_images: int) -> tuple[Extremes, int]:
     """The checkpoint's extremes and next image when it was made with ``config``; else empty extremes at image 0."""
     resumed = _load_checkpoint(ckpt, config) if ckpt.is_dir() else None
     if resumed is not None:

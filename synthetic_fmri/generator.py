@@ -105,7 +105,7 @@ def layer_for_roi(roi_index: int, n_rois: int, n_layers: int, rng: np.random.Gen
     return int(np.clip(np.rint(mean + rng.normal(0.0, 0.6)), 0, n_layers - 1))
 
 
-def assign_sources(
+def _assign_sources(
     layout: Layout, layers: list[str], design: Design, has_gabor: bool, category_names: list[str] | None,
     rng: np.random.Generator,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -161,7 +161,7 @@ def _feature_moments(features: np.ndarray, chunk: int = 128) -> tuple[np.ndarray
     return mean, sd
 
 
-def source_signals(source: SourceSpace, n_voxels: int, rng: np.random.Generator, chunk: int = 64) -> np.ndarray:
+def _source_signals(source: SourceSpace, n_voxels: int, rng: np.random.Generator, chunk: int = 64) -> np.ndarray:
     """Noise-free responses (N, n_voxels) of voxels driven by ``source``, unit variance.
 
     Conv maps: weight ``a[c] * g[h, w]`` with random channel weights ``a`` and a
@@ -192,7 +192,7 @@ def source_signals(source: SourceSpace, n_voxels: int, rng: np.random.Generator,
     return _standardise(signals)
 
 
-def category_signals(labels: np.ndarray, preferred: int, n_voxels: int, rng: np.random.Generator) -> np.ndarray:
+def _category_signals(labels: np.ndarray, preferred: int, n_voxels: int, rng: np.random.Generator) -> np.ndarray:
     """Voxels preferring category ``preferred``: weight 1 on it, small weights on the rest."""
     weights = rng.normal(0.0, 0.15, size=(labels.shape[1], n_voxels))
     weights[preferred] = rng.uniform(0.8, 1.2, n_voxels)
@@ -217,8 +217,8 @@ def _mix_sources(spaces: Mapping[str, SourceSpace], design: Design, kind, space,
     members = np.flatnonzero((kind != "noise") & (rng.random(len(kind)) < design.mixture_share))
     w = rng.uniform(lo, hi, len(members))
     if len(members):
-        s_a = source_signals(spaces[pair[0]], len(members), rng)
-        s_b = source_signals(spaces[pair[1]], len(members), rng)
+        s_a = _source_signals(spaces[pair[0]], len(members), rng)
+        s_b = _source_signals(spaces[pair[1]], len(members), rng)
         signal[:, members] = _standardise(np.sqrt(w) * s_a + np.sqrt(1 - w) * s_b)
         space[members] = f"{pair[0]}+{pair[1]}"
     share = np.full(len(kind), np.nan)
@@ -236,9 +236,9 @@ def _mix_baselines(signal, space, layout, layers, design, spaces, categories, na
             continue
         preferred = _preferred(roi, names) if names else None
         if preferred is not None and labels is not None:
-            base, base_name = category_signals(labels, names.index(preferred), len(members), rng), "categories"
+            base, base_name = _category_signals(labels, names.index(preferred), len(members), rng), "categories"
         elif "gabor" in spaces:
-            base, base_name = source_signals(spaces["gabor"], len(members), rng), "gabor"
+            base, base_name = _source_signals(spaces["gabor"], len(members), rng), "gabor"
         else:
             continue
         signal[:, members] = _standardise(np.sqrt(1 - share) * signal[:, members] + np.sqrt(share) * base)
@@ -334,8 +334,8 @@ def simulate_replicated(
     rng = np.random.default_rng(seed)
     layout = layout or cortex_layout(design.voxels_per_roi, tuple(design.rois))
     names = list(categories.names) if categories is not None else None
-    kind, space, snr = assign_sources(layout, layers, design, "gabor" in spaces, names, rng)
-    signal = voxel_signals(spaces, categories, layout, space, rng)
+    kind, space, snr = _assign_sources(layout, layers, design, "gabor" in spaces, names, rng)
+    signal = _voxel_signals(spaces, categories, layout, space, rng)
     mixture = _mix_sources(spaces, design, kind, space, signal, rng) if design.mixture_share > 0 else None
     dominant, share_of = _dominant_sources(kind, space, mixture, design)
     if design.baseline_mix:
@@ -384,7 +384,7 @@ def _checked_spaces(spaces, layers: list[str] | None, n_images: int) -> tuple[di
     return spaces, layers
 
 
-def voxel_signals(spaces: Mapping[str, SourceSpace], categories: Categories | None, layout: Layout,
+def _voxel_signals(spaces: Mapping[str, SourceSpace], categories: Categories | None, layout: Layout,
                   space: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """(N, V) image-locked signals, unit variance: each voxel's from its source space (``space``), a
     category voxel's from its ROI's preferred category; noise voxels 0."""
@@ -399,9 +399,9 @@ def voxel_signals(spaces: Mapping[str, SourceSpace], categories: Categories | No
             for roi in np.unique(layout.roi[members]):
                 sub = members[layout.roi[members] == roi]
                 preferred = names.index(_preferred(roi, names))
-                signal[:, sub] = category_signals(labels, preferred, len(sub), rng)
+                signal[:, sub] = _category_signals(labels, preferred, len(sub), rng)
         else:
-            signal[:, members] = source_signals(spaces[space_name], len(members), rng)
+            signal[:, members] = _source_signals(spaces[space_name], len(members), rng)
     return signal
 
 

@@ -87,7 +87,7 @@ def _nearest_free(order: np.ndarray, free: np.ndarray, n: int) -> np.ndarray:
     return order[free[order]][:n]
 
 
-def hemisphere_rois(hemi: Hemisphere, side: str, counts: dict[str, int]) -> dict[str, np.ndarray]:
+def _hemisphere_rois(hemi: Hemisphere, side: str, counts: dict[str, int]) -> dict[str, np.ndarray]:
     """Vertex indices of each ROI on one hemisphere (``counts``: ROI -> vertices wanted)."""
     graph = edge_graph(hemi)
     free = hemi.on_patch.copy()  # cut vertices (medial wall) are drawn nowhere on the flatmap: none is used
@@ -130,7 +130,7 @@ def fsaverage_layout(voxels_per_roi: int, rois: tuple[str, ...] = ROIS, mesh: st
     """``voxels_per_roi`` vertices per ROI on ``mesh`` (half per hemisphere): ROI by ROI, left hemisphere first."""
     meshes = load_mesh(mesh)
     per_hemi = {"left": {r: (voxels_per_roi + 1) // 2 for r in rois}, "right": {r: voxels_per_roi // 2 for r in rois}}
-    placed = {side: hemisphere_rois(meshes[side], side, per_hemi[side]) for side in HEMIS}
+    placed = {side: _hemisphere_rois(meshes[side], side, per_hemi[side]) for side in HEMIS}
     roi, hemi, vertex = [], [], []
     for name in rois:  # ROI by ROI, as the sheet lists them: the generator's draws are then the sheet's
         for side in HEMIS:

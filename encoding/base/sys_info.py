@@ -23,7 +23,7 @@ OPTIONAL = {"dask": "dask", "distributed": "distributed", "himalaya": "himalaya"
             "nilearn": "nilearn", "psutil": "psutil"}
 
 
-def package_version(name: str) -> str | None:
+def _package_version(name: str) -> str | None:
     try:
         return version(name)
     except PackageNotFoundError:
@@ -36,7 +36,7 @@ def versions() -> dict:
     import torch
     import torchvision
 
-    return {"pixels2voxels": package_version("pixels2voxels") or "unknown", "python": platform.python_version(),
+    return {"pixels2voxels": _package_version("pixels2voxels") or "unknown", "python": platform.python_version(),
             "numpy": np.__version__, "scipy": scipy.__version__, "torch": torch.__version__,
             "torchvision": torchvision.__version__, "platform": platform.platform()}
 
@@ -48,7 +48,7 @@ def _importable(module: str) -> bool:
         return False
 
 
-def stage_fast_paths(device: str = "cpu") -> dict[str, dict]:
+def _stage_fast_paths(device: str = "cpu") -> dict[str, dict]:
     """The dtype and layout each stage computes in on ``device``, as the code will choose it."""
     from .hardware import fast_path, gabor_fast_path
 
@@ -91,11 +91,11 @@ def collect(device: str = "cpu") -> dict:
         for i in range(torch.cuda.device_count()):
             cuda.append(capabilities(f"cuda:{i}").to_dict())
     return {
-        "pixels2voxels": package_version("pixels2voxels"),
+        "pixels2voxels": _package_version("pixels2voxels"),
         "python": f"{platform.python_implementation()} {platform.python_version()} ({sys.executable})",
         "platform": platform.platform(),
-        "dependencies": {name: package_version(name) for name in REQUIRED},
-        "optional": {name: package_version(name) if _importable(module) else None for name, module in OPTIONAL.items()},
+        "dependencies": {name: _package_version(name) for name in REQUIRED},
+        "optional": {name: _package_version(name) if _importable(module) else None for name, module in OPTIONAL.items()},
         "cpu": capabilities("cpu").to_dict(),
         "torch": {"version": torch.__version__, "cpu_capability": torch.backends.cpu.get_cpu_capability(),
                   "onednn": onednn.group(1) if onednn else None, "blas": blas.group(1) if blas else None,
@@ -103,7 +103,7 @@ def collect(device: str = "cpu") -> dict:
         "numpy_blas": _blas(),
         "threads": thread_settings(),
         "cuda_devices": cuda,
-        "fast_paths": {device: stage_fast_paths(device)},
+        "fast_paths": {device: _stage_fast_paths(device)},
     }
 
 

@@ -233,7 +233,7 @@ def _flat(file: MeshFile, coordinates: np.ndarray, faces: np.ndarray) -> tuple[n
     return flat[:, :2], patch_faces
 
 
-def read_hemisphere(files: dict[str, MeshFile]) -> Hemisphere:
+def _read_hemisphere(files: dict[str, MeshFile]) -> Hemisphere:
     """One hemisphere's files (kind -> file) as a Hemisphere (module docstring); InputError for any bad file."""
     reference = files.get("midthickness") or files["pial"]
     coordinates, faces = _read_surface(reference.path)
@@ -289,7 +289,7 @@ def read_native_mesh(paths: Sequence[str | Path]) -> NativeMesh:
         other = "right" if flat[0] == "left" else "left"
         raise InputError(f"a flat surface for the {flat[0]} hemisphere but none for the {other}: give both or neither",
                          by_hemi[flat[0]]["flat"].path)
-    return NativeMesh({h: read_hemisphere(by_hemi[h]) for h in HEMIS},
+    return NativeMesh({h: _read_hemisphere(by_hemi[h]) for h in HEMIS},
                       {h: tuple(k for k in KINDS if k in by_hemi[h]) for h in HEMIS})
 
 

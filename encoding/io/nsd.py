@@ -71,7 +71,7 @@ class NsdTrials:
     table: str  # which file gave the trials
 
 
-def parse_sessions(text: str | Sequence[int] | None) -> list[int] | None:
+def _parse_sessions(text: str | Sequence[int] | None) -> list[int] | None:
     """``"1-8,12"`` -> [1, ..., 8, 12]; a list passes through; None means every session of the design."""
     if text is None or not isinstance(text, str):
         return None if text is None else sorted({int(s) for s in text})
@@ -85,7 +85,7 @@ def parse_sessions(text: str | Sequence[int] | None) -> list[int] | None:
     return sorted(sessions)
 
 
-def read_expdesign(path: Path) -> dict[str, np.ndarray]:
+def _read_expdesign(path: Path) -> dict[str, np.ndarray]:
     """``masterordering``, ``subjectim``, ``sharedix`` of ``nsd_expdesign.mat`` (MATLAB v5, 1-based)."""
     from scipy.io import loadmat
 
@@ -104,9 +104,9 @@ def read_expdesign(path: Path) -> dict[str, np.ndarray]:
             "sharedix": np.asarray(mat["sharedix"]).astype(np.int64).ravel()}
 
 
-def read_trials(layout: NsdLayout) -> NsdTrials:
+def _read_trials(layout: NsdLayout) -> NsdTrials:
     """The trial -> 73KID join (module docstring), from responses.tsv or the design; checked against each other."""
-    design = read_expdesign(layout.expdesign)
+    design = _read_expdesign(layout.expdesign)
     order, subjectim = design["masterordering"], design["subjectim"]
     if layout.subject > subjectim.shape[0]:
         raise InputError(f"subject {layout.subject} does not exist: subjectim has {subjectim.shape[0]} rows",
@@ -178,9 +178,9 @@ def check_nsd_import(root, subject: int, space: str, rois: Sequence[str], out: P
     layout = NsdLayout(Path(root), int(subject), space, BETAS)
     if not layout.root.is_dir():
         raise InputError("NSD root folder does not exist", layout.root)
-    trials = read_trials(layout)
+    trials = _read_trials(layout)
     in_design = sorted(set(trials.session.tolist()))
-    wanted = parse_sessions(sessions) or in_design
+    wanted = _parse_sessions(sessions) or in_design
     absent = [s for s in wanted if s not in in_design]
     if absent:
         raise InputError(f"session {absent[0]} is not among {layout.subj}'s sessions in {trials.table} "
@@ -233,7 +233,7 @@ def _ranges(values: Sequence[int]) -> str:
     return ", ".join(f"{a}-{b}" if a != b else f"{a}" for a, b in out)
 
 
-def zscore_session(block: np.ndarray) -> np.ndarray:
+def _zscore_session(block: np.ndarray) -> np.ndarray:
     """Each voxel over the session's trials: population sd, NaN ignored, a constant voxel 0 (StandardScaler)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # an all-NaN voxel stays NaN
@@ -319,7 +319,7 @@ def _write_arrays(plan: NsdPlan, tmp: Path, zscore_sessions: bool) -> int:
             block = read_session(source, plan.rois.index)  # (trials, V): the only betas in memory
             bad |= ~np.isfinite(block).all(axis=0)
             if zscore_sessions:
-                block = zscore_session(block)
+                block = _zscore_session(block)
             for row, t in enumerate(np.flatnonzero(session == source.session)):  # the file's trials in time order
                 if slot[t] < 0:
                     continue  # its image is seen fewer times than its split's most-seen

@@ -36,7 +36,7 @@ HEMI_PREFIX = {"left": "lh", "right": "rh"}
 # ---------------------------------------------------------------- ROI atlases
 
 
-def read_ctab(path: Path) -> dict[int, str]:
+def _read_ctab(path: Path) -> dict[int, str]:
     """``value name`` per line (further columns, FreeSurfer's colours, ignored); InputError when malformed."""
     if not path.is_file():
         raise InputError("file is missing", path)
@@ -60,7 +60,7 @@ def read_ctab(path: Path) -> dict[int, str]:
 
 def find_ctab(candidates: list[Path]) -> tuple[Path, dict[int, str]]:
     """The color table among ``candidates`` (subject's label folder first); two that disagree are refused."""
-    found = [(p, read_ctab(p)) for p in candidates if p.is_file()]
+    found = [(p, _read_ctab(p)) for p in candidates if p.is_file()]
     if not found:
         raise InputError("file is missing (the atlas's label names)", candidates[0])
     for path, table in found[1:]:
@@ -70,7 +70,7 @@ def find_ctab(candidates: list[Path]) -> tuple[Path, dict[int, str]]:
     return found[0]
 
 
-def integer_labels(values: np.ndarray, path: Path) -> np.ndarray:
+def _integer_labels(values: np.ndarray, path: Path) -> np.ndarray:
     """Label values as int; InputError where a value is not a whole number."""
     values = np.asarray(values)
     if values.dtype.kind == "f":
@@ -95,10 +95,10 @@ def read_volume_atlas(path: Path, ref: VolumeAtlas | None) -> VolumeAtlas:
         raise InputError(f"shape {image.shape} is not a 3-D label volume", path)
     if ref is not None:
         check_grid(path, image.shape, image.affine, ref.path, ref.labels.shape, ref.affine)
-    return VolumeAtlas(path, integer_labels(np.asanyarray(image.dataobj), path), np.asarray(image.affine))
+    return VolumeAtlas(path, _integer_labels(np.asanyarray(image.dataobj), path), np.asarray(image.affine))
 
 
-def load_mgh(path: Path):
+def _load_mgh(path: Path):
     """The MGH/MGZ image at ``path`` (header only until its data are read); InputError when it cannot be."""
     import nibabel as nib
 
@@ -113,10 +113,10 @@ def load_mgh(path: Path):
 
 def read_surface_labels(path: Path, n_vertices: int) -> np.ndarray:
     """One hemisphere's ``.mgz`` labels, (n_vertices,) int."""
-    image = load_mgh(path)
+    image = _load_mgh(path)
     if int(np.prod(image.shape)) != n_vertices or image.shape[0] != n_vertices:
         raise InputError(f"shape {image.shape} is not the {n_vertices} vertices of fsaverage's hemisphere", path)
-    return integer_labels(np.asanyarray(image.dataobj).reshape(n_vertices), path)
+    return _integer_labels(np.asanyarray(image.dataobj).reshape(n_vertices), path)
 
 
 # ---------------------------------------------------------------- session betas
@@ -134,7 +134,7 @@ class SessionBetas:
     scale: float  # to percent signal change: 1/300 for int16, 1 for float
 
 
-def psc_scale(dtype: np.dtype, path: Path, slope: float = 1.0, inter: float = 0.0) -> float:
+def _psc_scale(dtype: np.dtype, path: Path, slope: float = 1.0, inter: float = 0.0) -> float:
     """The factor to percent signal change (module docstring); what the manual does not cover is refused."""
     dtype = np.dtype(dtype)
     if (slope, inter) != (1.0, 0.0):
@@ -162,7 +162,7 @@ def open_hdf5_session(session: int, path: Path, grid: tuple[int, int, int]) -> S
     if len(shape) != 4 or shape[1:] != tuple(reversed(grid)):
         raise InputError(f"dataset 'betas' has shape {shape}; the ROI volumes' grid {grid} stored as the manual "
                          f"says needs (trials, {grid[2]}, {grid[1]}, {grid[0]})", path)
-    return SessionBetas(session, "hdf5", [path], int(shape[0]), str(dtype), psc_scale(dtype, path))
+    return SessionBetas(session, "hdf5", [path], int(shape[0]), str(dtype), _psc_scale(dtype, path))
 
 
 def open_nifti_session(session: int, path: Path, ref: VolumeAtlas) -> SessionBetas:
@@ -172,7 +172,7 @@ def open_nifti_session(session: int, path: Path, ref: VolumeAtlas) -> SessionBet
         raise InputError(f"shape {image.shape} is not X x Y x Z x trials", path)
     check_grid(path, image.shape, image.affine, ref.path, ref.labels.shape, ref.affine)
     proxy = image.dataobj
-    scale = psc_scale(proxy.dtype, path, float(proxy.slope), float(proxy.inter))
+    scale = _psc_scale(proxy.dtype, path, float(proxy.slope), float(proxy.inter))
     return SessionBetas(session, "nifti", [path], int(image.shape[3]), str(proxy.dtype), scale)
 
 
@@ -181,12 +181,12 @@ def open_mgh_session(session: int, paths: dict[str, Path], n_vertices: int) -> S
     found = {}
     for hemi in HEMIS:
         path = paths[hemi]
-        image = load_mgh(path)
+        image = _load_mgh(path)
         shape = image.shape
         if len(shape) != 4 or shape[0] != n_vertices or tuple(shape[1:3]) != (1, 1):
             raise InputError(f"shape {shape} is not fsaverage's {n_vertices} vertices x 1 x 1 x trials", path)
         proxy = image.dataobj
-        found[hemi] = (int(shape[3]), proxy.dtype, psc_scale(proxy.dtype, path, float(proxy.slope),
+        found[hemi] = (int(shape[3]), proxy.dtype, _psc_scale(proxy.dtype, path, float(proxy.slope),
                                                               float(proxy.inter)))
     if found["left"] != found["right"]:
         raise InputError(f"has {found['right'][0]} trials of {found['right'][1]}, the left hemisphere's file "

@@ -80,7 +80,7 @@ class RoiRequest:
     labels: list[str]
 
 
-def parse_roi_request(spec: str) -> RoiRequest:
+def _parse_roi_request(spec: str) -> RoiRequest:
     """``ATLAS``, ``ATLAS:LABEL`` or ``NAME=ATLAS:LABEL+LABEL...`` (module docstring)."""
     name, sep, rest = str(spec).partition("=")
     if not sep:
@@ -116,7 +116,7 @@ def read_rois(layout: NsdLayout, specs: Sequence[str], overlap: str) -> NsdRois:
     """The ROIs asked for, on the subject's grid or fsaverage's vertices; InputError naming the file at fault."""
     if not specs:
         raise InputError("no ROIs given (expected e.g. --rois V1=prf-visualrois:V1v+V1d floc-faces:FFA-1)")
-    requests = [parse_roi_request(s) for s in specs]
+    requests = [_parse_roi_request(s) for s in specs]
     labels, tables, files, grid = {}, {}, {}, None
     for atlas in dict.fromkeys(r.atlas for r in requests):
         if layout.space == "fsaverage":

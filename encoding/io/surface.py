@@ -198,7 +198,7 @@ class SurfaceRois:
     overlap: dict
 
 
-def parse_surface_rois(specs: Sequence[str], counts: dict[str, int], overlap: str = "error") -> SurfaceRois:
+def _parse_surface_rois(specs: Sequence[str], counts: dict[str, int], overlap: str = "error") -> SurfaceRois:
     """``NAME=FILE[,FILE...]`` specs -> the study's vertices and their ROIs (module docstring)."""
     if overlap not in OVERLAP_RULES:
         raise InputError(f"--overlap must be one of {', '.join(OVERLAP_RULES)}, got {overlap!r}")
@@ -286,7 +286,7 @@ def check_surface_import(mesh: str, betas_train, betas_test, order_train, order_
         if n["left"] != n["right"]:
             raise InputError(f"{split} betas: the left hemisphere has {n['left']} presentations, the right "
                              f"{n['right']}", sources[split]["right"][0].path)
-    rois = parse_surface_rois(roi_specs, counts, overlap)
+    rois = _parse_surface_rois(roi_specs, counts, overlap)
     stimuli, volumes = {}, {}
     for split, order_file, stim_file in (("train", order_train, stimuli_train), ("test", order_test, stimuli_test)):
         stimuli[split] = read_stimuli(Path(stim_file))
@@ -302,7 +302,7 @@ def check_surface_import(mesh: str, betas_train, betas_test, order_train, order_
     return SurfacePlan(mesh, sources, rois, stimuli, volumes, labels, native)
 
 
-def surface_responses(plan: SurfacePlan, split: str) -> np.ndarray:
+def _surface_responses(plan: SurfacePlan, split: str) -> np.ndarray:
     """(repeats, N, V) betas of one split at the ROI vertices; InputError where they are not finite."""
     rois = plan.rois
     columns = []
@@ -330,7 +330,7 @@ def import_surface_study(mesh: str, betas_train, betas_test, order_train, order_
     if rois.overlap["vertices"]:
         kept = "given to the ROI listed first" if overlap == "first" else "left out"
         print(f"note: {rois.overlap['vertices']} vertex(es) lie in more than one ROI: {kept} (--overlap {overlap})")
-    responses = {split: surface_responses(plan, split) for split in ("train", "test")}  # only now the betas
+    responses = {split: _surface_responses(plan, split) for split in ("train", "test")}  # only now the betas
     native = plan.native
     x, y = flat_xy(load_mesh(mesh) if native is None else native.hemispheres, rois.hemi, rois.vertex)
     voxels = {"voxel": np.arange(len(rois.vertex)), "roi": rois.roi, "x": x, "y": y, "hemi": rois.hemi,

@@ -99,7 +99,7 @@ def _subject_exists(layout: ThingsLayout) -> None:
                          layout.table("ResponseData.h5"))
 
 
-def read_things_rois(layout: ThingsLayout, specs: Sequence[str], overlap: str, n_voxels: int,
+def _read_things_rois(layout: ThingsLayout, specs: Sequence[str], overlap: str, n_voxels: int,
                      voxel_id: np.ndarray) -> ThingsRois:
     """The ROI columns asked for, the voxels' coordinates; InputError for a column that is not 0/1."""
     path = layout.table("VoxelMetadata.csv")
@@ -160,7 +160,7 @@ def _check_brainmask(layout: ThingsLayout, ijk_all: np.ndarray):
     return image
 
 
-def check_things_import(root, subject: int, rois: Sequence[str], out: Path, images=None,
+def _check_things_import(root, subject: int, rois: Sequence[str], out: Path, images=None,
                         image_size: int = DEFAULT_IMAGE_SIZE, overlap: str = "error",
                         force: bool = False) -> ThingsPlan:
     """Every check that reads no response, cheapest first; InputError, one line, for the first thing wrong."""
@@ -192,7 +192,7 @@ def check_things_import(root, subject: int, rois: Sequence[str], out: Path, imag
     if not (split == 0).any() or not (split == 1).any():
         raise InputError("needs both train and test trials (trial_type)", path)
     selections = {name: max_repeat_selection(stimulus[split == s].astype(str)) for s, name in enumerate(SPLITS)}
-    roi_set = read_things_rois(layout, rois, overlap, responses.n_voxels, responses.voxel_id)
+    roi_set = _read_things_rois(layout, rois, overlap, responses.n_voxels, responses.voxel_id)
     mask = _check_brainmask(layout, roi_set.table_ijk)
     if not layout.images.is_dir():
         raise InputError("folder of THINGS images is missing (pass --images, the folder of one sub-folder per "
@@ -244,7 +244,7 @@ def import_things_fmri(root, subject: int, rois: Sequence[str], out, images=None
         For anything missing or inconsistent, in one line, before a response is read (and nothing is written).
     """
     out = Path(out)
-    plan = check_things_import(root, subject, rois, out, images, image_size, overlap, force)
+    plan = _check_things_import(root, subject, rois, out, images, image_size, overlap, force)
     with atomic_directory(out, force=force) as tmp:
         nonfinite = _write_arrays(plan, tmp)
         _write_tables(plan, tmp, name or out.name, nonfinite)

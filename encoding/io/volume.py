@@ -357,16 +357,16 @@ def import_study(
         One line naming the offending file, for any disagreement between inputs.
     """
     out = Path(out)
-    plan = check_import(betas_train, betas_test, order_train, order_test, stimuli_train, stimuli_test, roi_masks,
+    plan = _check_import(betas_train, betas_test, order_train, order_test, stimuli_train, stimuli_test, roi_masks,
                         out, force, overlap, categories)
     if plan.masks.overlap["voxels"]:
         shared = ", ".join(f"{pair} {n}" for pair, n in plan.masks.overlap["shared"].items())
         kept = "given to the ROI listed first" if overlap == "first" else "left out"
         print(f"note: {plan.masks.overlap['voxels']} voxel(s) lie in more than one ROI mask ({shared}): {kept} "
               f"(--overlap {overlap})")
-    responses = {split: read_split_responses(sources, plan.masks, plan.volumes[split], split)
+    responses = {split: _read_split_responses(sources, plan.masks, plan.volumes[split], split)
                  for split, sources in plan.sources.items()}  # only now the voxel data
-    study = imported_study(plan, responses, name or out.name, subject, order_train, order_test)
+    study = _imported_study(plan, responses, name or out.name, subject, order_train, order_test)
     save_study(study, out, force=force)
     counts = ", ".join(f"{n} {int((plan.masks.roi == n).sum())}" for n in plan.masks.names)
     print(
@@ -387,7 +387,7 @@ class ImportPlan:
     categories: Categories | None
 
 
-def check_import(betas_train, betas_test, order_train, order_test, stimuli_train, stimuli_test, roi_masks,
+def _check_import(betas_train, betas_test, order_train, order_test, stimuli_train, stimuli_test, roi_masks,
                  out: Path, force: bool, overlap: str = "error", categories=None) -> ImportPlan:
     """Everything that can be checked from headers, tables and images, before any beta is read.
 
@@ -417,7 +417,7 @@ def check_import(betas_train, betas_test, order_train, order_test, stimuli_train
     return ImportPlan(sources, masks, stimuli, volumes, labels)
 
 
-def read_split_responses(sources: list[BetaSource], masks: RoiMasks, volumes: list[list[int]], split: str) -> np.ndarray:
+def _read_split_responses(sources: list[BetaSource], masks: RoiMasks, volumes: list[list[int]], split: str) -> np.ndarray:
     """(repeats, N, V) betas of one split at the ROI voxels; InputError where they are not finite."""
     responses = gather_responses(sources, masks.ijk, volumes, split)
     bad = ~np.isfinite(responses)
@@ -432,7 +432,7 @@ def read_split_responses(sources: list[BetaSource], masks: RoiMasks, volumes: li
     return responses
 
 
-def imported_study(plan: ImportPlan, responses: dict[str, np.ndarray], name: str, subject: str, order_train,
+def _imported_study(plan: ImportPlan, responses: dict[str, np.ndarray], name: str, subject: str, order_train,
                    order_test) -> Study:
     """The study: responses, the voxel table (ROI, lightbox x/y, i/j/k), the mask and where it came from."""
     import nibabel as nib

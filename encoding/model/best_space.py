@@ -50,7 +50,7 @@ class ModelFit:
     timings: dict[str, float] = field(default_factory=dict)
 
 
-def fit_space(
+def _fit_space(
     name: str,
     X_train: np.ndarray,
     X_test: np.ndarray,
@@ -134,6 +134,6 @@ def fit_candidate_spaces(
         if progress is not None:
             progress(name)
         X_train, X_test = load()
-        per_space[name] = fit_space(name, X_train, X_test, Y_train, Y_test, alphas, cv, alpha_per_voxel, device,
+        per_space[name] = _fit_space(name, X_train, X_test, Y_train, Y_test, alphas, cv, alpha_per_voxel, device,
                                     voxel_batch, scoring)
     return select_best_space(per_space, n_test=Y_test.shape[0], p_threshold=p_threshold)

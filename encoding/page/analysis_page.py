@@ -131,10 +131,10 @@ def build_page(inputs: PageInputs, n_best: int = N_BEST) -> tuple[str, list[str]
         layers.append(figure(figure_png(plot_layer_histograms(data, title=f"{label}: best layer per ROI (solid: "
                                                                            "significant; pale: fitted, not significant)"),
                                         HISTOGRAM_DPI), f"{label}: best-layer histogram per ROI"))
-    sections.append(("maps", "Flatmaps and brain views", "\n".join(maps) + brain_views(p)))
+    sections.append(("maps", "Flatmaps and brain views", "\n".join(maps) + _brain_views(p)))
     sections.append(("layers", "Best layer per ROI", "\n".join(layers)))
-    sections.append(("partition", "The joint model's partition", partition_section(p)))
-    sections.append(("tuning", "Voxel tuning", tuning_section(p)))
+    sections.append(("partition", "The joint model's partition", _partition_section(p)))
+    sections.append(("tuning", "Voxel tuning", _tuning_section(p)))
     rows = [row for label, fit, data in zip(p.labels, p.fits, p.data)
             for row in best_voxels_rows(label, fit, data.rois, n_best)]
     sections.append(("voxels", "Best voxels per ROI", table(
@@ -146,7 +146,7 @@ def build_page(inputs: PageInputs, n_best: int = N_BEST) -> tuple[str, list[str]
     return document(title, sections, subtitle), [t for _, t, _ in sections]
 
 
-def brain_views(p: PageInputs) -> str:
+def _brain_views(p: PageInputs) -> str:
     """Static views from the figures folders; the interactive viewer where the study is MNI152 and nilearn is here."""
     from encoding.viz.volume_views import brain_maps, standard_space
 
@@ -174,7 +174,7 @@ def brain_views(p: PageInputs) -> str:
     return "\n".join(parts)
 
 
-def partition_section(p: PageInputs) -> str:
+def _partition_section(p: PageInputs) -> str:
     if not p.partition_md:
         return '<p class="note">No fit here has a joint model (p2v fit --joint).</p>'
     parts = [markdown_table(p.partition_md)]
@@ -184,7 +184,7 @@ def partition_section(p: PageInputs) -> str:
     return "\n".join(parts)
 
 
-def tuning_section(p: PageInputs) -> str:
+def _tuning_section(p: PageInputs) -> str:
     if not p.tuning:
         return '<p class="note">No tuning run given (p2v tuning; p2v page --tuning DIR).</p>'
     parts = []

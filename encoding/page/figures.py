@@ -44,7 +44,7 @@ def hover_map(fig, data: FlatmapData, dpi: float = FLATMAP_DPI) -> HoverMap:
     pitch = voxel_pitch(data.x, data.y)
     corner = ax.transData.transform([[data.x[0], data.y[0]], [data.x[0] + pitch, data.y[0]]])
     half = abs(float(corner[1, 0] - corner[0, 0])) / 2
-    png = canvas_png(canvas)  # the very pixels the positions were read from: no second draw
+    png = _canvas_png(canvas)  # the very pixels the positions were read from: no second draw
     voxels = {
         "width": int(width), "height": int(height), "half": round(half, 2),
         "px": np.round(centres[:, 0], 2).tolist(), "py": np.round(height - centres[:, 1], 2).tolist(),
@@ -56,7 +56,7 @@ def hover_map(fig, data: FlatmapData, dpi: float = FLATMAP_DPI) -> HoverMap:
     return HoverMap(png, voxels)
 
 
-def canvas_png(canvas) -> bytes:
+def _canvas_png(canvas) -> bytes:
     """The drawn Agg canvas as an optimised RGB PNG."""
     import io
 

@@ -67,7 +67,7 @@ def write_report(
         table.notes.append("ROI order: no study.json found, default order used.")
     partition = partition_table([f.voxels for f in loaded], table.rois, labels, n_bootstrap=n_bootstrap, seed=seed,
                                 methods=[f.meta.get("joint", {}).get("partition") for f in loaded])
-    joint = joint_summaries(loaded, labels, table.rois, n_bootstrap, seed)
+    joint = _joint_summaries(loaded, labels, table.rois, n_bootstrap, seed)
     markdown = table.to_markdown()
     with atomic_directory(out, force=force) as tmp:
         (tmp / "table.csv").write_text(table.to_csv())
@@ -94,7 +94,7 @@ def write_report(
     return table
 
 
-def joint_summaries(loaded, labels, rois, n_bootstrap: int, seed: int) -> list:
+def _joint_summaries(loaded, labels, rois, n_bootstrap: int, seed: int) -> list:
     """:func:`encoding.report.joint_summary.joint_summary` of every fit whose voxels.tsv has its columns."""
     from .joint_summary import SINGLE_PREFIX, joint_summary, single_spaces
 

@@ -95,7 +95,7 @@ def dirichlet_candidates(n_iter: int, n_spaces: int, concentration=(0.1, 1.0), r
     return gammas
 
 
-def check_candidates(n_iter, n_spaces: int, concentration, random_state) -> np.ndarray:
+def _check_candidates(n_iter, n_spaces: int, concentration, random_state) -> np.ndarray:
     """The candidate weights: drawn (``n_iter`` an int) or given ((n_iter, n_spaces), >= 0, no zero row)."""
     if isinstance(n_iter, (int, np.integer)) and not isinstance(n_iter, bool):
         return dirichlet_candidates(int(n_iter), n_spaces, concentration, random_state)
@@ -130,7 +130,7 @@ class SpaceKernels:
         return K
 
 
-def space_kernels(spaces, chunk_size=None, *, device="cpu", dtype=torch.float32, progress=None) -> SpaceKernels:
+def _space_kernels(spaces, chunk_size=None, *, device="cpu", dtype=torch.float32, progress=None) -> SpaceKernels:
     """Z-score every space (n, p_i) with its own statistics and form its kernel, ``chunk_size`` columns at a time."""
     parts = [zscore_kernel(X, chunk_size, device=device, dtype=dtype, progress=progress) for X in spaces]
     return SpaceKernels([z.mean for z in parts], [z.scale for z in parts], [z.kernel for z in parts])
@@ -168,7 +168,7 @@ class RandomSearch:
         return self.alpha_index[self.best, np.arange(self.best.size)]
 
 
-def degrees_of_freedom(bases, alphas) -> np.ndarray:
+def _degrees_of_freedom(bases, alphas) -> np.ndarray:
     """Effective degrees of freedom ``sum_k s_k / (s_k + alpha)`` (A,) of kernel ridge, averaged over the folds' bases."""
     alphas = np.asarray(alphas, dtype=np.float64)
     dof = [(s[:, None] / (s[:, None] + alphas[None, :])).sum(0)
@@ -203,7 +203,7 @@ def random_search_cv(kernels: SpaceKernels, Y, candidates, alphas, splits, *, y_
         bases = dual_bases(kernels.combine(gamma), splits)
         cv = cv_scores(bases, Y, alphas, y_mean=y_mean, voxel_batch=voxel_batch, device=device, dtype=dtype,
                        progress=progress, scoring=scoring, sums=True)
-        dof_alpha = degrees_of_freedom(bases, alphas)
+        dof_alpha = _degrees_of_freedom(bases, alphas)
         total = cv.scores.sum(0)  # (A, V)
         mean = total / F
         alpha_index[u] = most_regularised(mean, order, tol)
@@ -237,7 +237,7 @@ def calibration_factor(slopes: np.ndarray) -> np.ndarray:
     return np.clip(slopes, 0.0, 1.0)
 
 
-def refit_banded(kernels: SpaceKernels, Y, candidates, search: RandomSearch, alphas, *, y_mean, voxel_batch=4096,
+def _refit_banded(kernels: SpaceKernels, Y, candidates, search: RandomSearch, alphas, *, y_mean, voxel_batch=4096,
                  device="cpu", dtype=torch.float32, progress=None) -> np.ndarray:
     """Dual coefficients (n, V) on all training rows, each voxel at its chosen weights and alpha.
 
@@ -401,17 +401,17 @@ class BandedRidgeCV(MultiOutputMixin, RegressorMixin, BaseEstimator):
             validate_data(self, X, reset=True, skip_check_array=True)  # n_features_in_, feature_names_in_
         alphas = check_alphas(self.alphas)
         scoring = check_scoring(self.scoring)
-        candidates = check_candidates(self.n_iter, len(spaces), self.concentration, self.random_state)
+        candidates = _check_candidates(self.n_iter, len(spaces), self.concentration, self.random_state)
         splits = kfold_splits(n, self.cv)
         dtype = torch.float64 if all(s.dtype == np.float64 for s in spaces) else torch.float32
         device = torch.device(self.device)
         common = dict(device=device, dtype=dtype, progress=self.progress)
 
         y_mean = column_means(Y)
-        kernels = space_kernels(spaces, self.chunk_size, **common)
+        kernels = _space_kernels(spaces, self.chunk_size, **common)
         search = random_search_cv(kernels, Y, candidates, alphas, splits, y_mean=y_mean,
                                   voxel_batch=self.voxel_batch, scoring=scoring, **common)
-        coef = refit_banded(kernels, Y, candidates, search, alphas, y_mean=y_mean,
+        coef = _refit_banded(kernels, Y, candidates, search, alphas, y_mean=y_mean,
                             voxel_batch=self.voxel_batch or 4096, **common)
 
         best_alphas = alphas[search.best_alpha_index]

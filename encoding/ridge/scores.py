@@ -79,7 +79,7 @@ class AlphaComponents:
     scale: np.ndarray | None = None
 
 
-def alpha_components(basis: SpectralBasis, alphas, n_targets: int, rtol: float | None = None) -> AlphaComponents:
+def _alpha_components(basis: SpectralBasis, alphas, n_targets: int, rtol: float | None = None) -> AlphaComponents:
     """The :class:`AlphaComponents` of a fold's basis for ``n_targets`` voxels.
 
     ``rtol`` truncates the SVD; its default, ``sqrt(n_train) * eps`` of the
@@ -210,7 +210,7 @@ def cv_scores(bases: Sequence[SpectralBasis], Y, alphas, *, y_mean=None, voxel_b
     y_mean = np.zeros(V, dtype=np_dtype) if y_mean is None else np.asarray(y_mean).astype(np_dtype)
     scores = np.zeros((len(bases), A, V))
     cross_sums, pp_sums = (np.zeros((len(bases), A, V)), np.zeros((len(bases), A, V))) if sums else (None, None)
-    comps = [alpha_components(basis, alphas, n_targets or V) for basis in bases]
+    comps = [_alpha_components(basis, alphas, n_targets or V) for basis in bases]
     # pp[a] = sum_kl c_ak c_al gram_kl: one product with the (K K, A) outer products
     coef_pairs = [(c.coef[:, :, None] * c.coef[:, None, :]).reshape(A, -1).T.contiguous() for c in comps]
     rows = [(_runs(b.train), _runs(b.test)) for b in bases]

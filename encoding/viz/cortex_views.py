@@ -77,7 +77,7 @@ def dual_cells(hemi: Hemisphere, shift: float, vertices: np.ndarray) -> tuple[np
     return np.concatenate(quads), np.concatenate(owner)
 
 
-def roi_boundaries(hemi: Hemisphere, shift: float, label: np.ndarray) -> np.ndarray:
+def _roi_boundaries(hemi: Hemisphere, shift: float, label: np.ndarray) -> np.ndarray:
     """Segments (s, 2, 2) outlining each labelled region's dual cells (``label``: per vertex, "" = none)."""
     faces = hemi.flat_faces
     p = hemi.flat + np.array([shift, 0.0])
@@ -99,7 +99,7 @@ def roi_boundaries(hemi: Hemisphere, shift: float, label: np.ndarray) -> np.ndar
     return np.concatenate(segments)
 
 
-def label_spots(hemi: Hemisphere, vertex, roi, x, y, rois: list[str], share: float = 0.25) -> list:
+def _label_spots(hemi: Hemisphere, vertex, roi, x, y, rois: list[str], share: float = 0.25) -> list:
     """(name, (x, y)) for each piece of an ROI on the flat patch holding at least ``share`` of its vertices.
 
     The patch is cut along the calcarine, so V1-V3 fall in two pieces (upper and lower bank): each gets its name,
@@ -130,7 +130,7 @@ def label_spots(hemi: Hemisphere, vertex, roi, x, y, rois: list[str], share: flo
     return spots
 
 
-def draw_cortex(ax, cortex: CortexData, colors: np.ndarray, mesh: dict[str, Hemisphere]) -> None:
+def _draw_cortex(ax, cortex: CortexData, colors: np.ndarray, mesh: dict[str, Hemisphere]) -> None:
     """Sulcal background, the drawn vertices' cells in ``colors``, ROI outlines and names, on ``ax``."""
     from matplotlib import patheffects
     from matplotlib.collections import LineCollection, PolyCollection
@@ -154,8 +154,8 @@ def draw_cortex(ax, cortex: CortexData, colors: np.ndarray, mesh: dict[str, Hemi
         ax.add_collection(PolyCollection(quads, facecolors=color_of[owner], edgecolors="none", rasterized=True))
         label = np.full(len(m.flat), "", dtype=object)
         label[cortex.vertex[rows]] = data.roi[rows]
-        ax.add_collection(LineCollection(roi_boundaries(m, shift[h], label), colors="black", linewidths=0.5))
-        for name, (lx, ly) in label_spots(m, cortex.vertex[rows], data.roi[rows], data.x[rows], data.y[rows],
+        ax.add_collection(LineCollection(_roi_boundaries(m, shift[h], label), colors="black", linewidths=0.5))
+        for name, (lx, ly) in _label_spots(m, cortex.vertex[rows], data.roi[rows], data.x[rows], data.y[rows],
                                           data.rois):
             ax.text(lx, ly, name, ha="center", va="center", fontsize=8, fontweight="bold", path_effects=halo)
     extent = np.concatenate([mesh[h].flat[mesh[h].on_patch] + np.array([shift[h], 0.0]) for h in HEMIS])
@@ -173,7 +173,7 @@ def _figure():
     return fig, fig.add_subplot()
 
 
-def plot_cortex_accuracy(cortex: CortexData, mesh: dict[str, Hemisphere], title: str = ""):
+def _plot_cortex_accuracy(cortex: CortexData, mesh: dict[str, Hemisphere], title: str = ""):
     """Figure: test r on the flat cortex (Fig. 9.2); grey where not fitted."""
     import matplotlib
     from matplotlib.cm import ScalarMappable
@@ -185,7 +185,7 @@ def plot_cortex_accuracy(cortex: CortexData, mesh: dict[str, Hemisphere], title:
     data = cortex.data
     vmax = accuracy_vmax(data.test_r)
     fig, ax = _figure()
-    draw_cortex(ax, cortex, accuracy_colors(data.test_r, data.stationary, vmax), mesh)
+    _draw_cortex(ax, cortex, accuracy_colors(data.test_r, data.stationary, vmax), mesh)
     bar = fig.colorbar(ScalarMappable(Normalize(0.0, vmax), matplotlib.colormaps[ACCURACY_CMAP]), ax=ax, shrink=0.7,
                        pad=0.01)
     bar.set_label("prediction accuracy (test r)")
@@ -203,7 +203,7 @@ def plot_cortex_layer(cortex: CortexData, mesh: dict[str, Hemisphere], title: st
 
     data = cortex.data
     fig, ax = _figure()
-    draw_cortex(ax, cortex, layer_colors(data), mesh)
+    _draw_cortex(ax, cortex, layer_colors(data), mesh)
     layer_legend(ax, data, "vertices", anchor=1.0)
     fig.suptitle(f"{title or f'Best layer per vertex on {cortex.mesh}'}\n(opacity = "
                  f"test r / {data.r_cutoff:.3f}, opaque = significant)", fontsize=12)
@@ -269,7 +269,7 @@ def projected_cortex(data: FlatmapData, study, mesh: dict[str, Hemisphere], how:
 # ---------------------------------------------------------------- inflated views and the job's files
 
 
-def inflated_values(cortex: CortexData, n_vertices: dict[str, int]) -> dict[str, dict[str, np.ndarray]]:
+def _inflated_values(cortex: CortexData, n_vertices: dict[str, int]) -> dict[str, dict[str, np.ndarray]]:
     """Per hemisphere, per mesh vertex: ``test_r`` (NaN where not drawn) and ``best_space`` (code, 0 = none)."""
     data = cortex.data
     codes = {s: k + 1 for k, s in enumerate(data.spaces)}
@@ -284,7 +284,7 @@ def inflated_values(cortex: CortexData, n_vertices: dict[str, int]) -> dict[str,
     return out
 
 
-def inflated_surfaces(mesh: dict[str, Hemisphere]):
+def _inflated_surfaces(mesh: dict[str, Hemisphere]):
     """The (meshes, sulcal depth) pair :func:`encoding.viz.volume_views.plot_surface` takes, from our inflated surfaces."""
     from nilearn.surface import InMemoryMesh, PolyMesh, SurfaceImage
 
@@ -292,7 +292,7 @@ def inflated_surfaces(mesh: dict[str, Hemisphere]):
     return {"inflated": inflated}, SurfaceImage(inflated, {h: np.asarray(mesh[h].sulc, float) for h in HEMIS})
 
 
-def write_cortex_figures(cortex: CortexData, mesh: dict[str, Hemisphere], out: str | Path, name: str = "",
+def _write_cortex_figures(cortex: CortexData, mesh: dict[str, Hemisphere], out: str | Path, name: str = "",
                          flat: bool = True, inflated: bool = True) -> list[str]:
     """``flat_accuracy`` and ``flat_best_layer`` (PNG, SVG) and ``inflated_{test_r,best_space}.png`` into ``out``.
 
@@ -305,7 +305,7 @@ def write_cortex_figures(cortex: CortexData, mesh: dict[str, Hemisphere], out: s
     prefix = f"{name}: " if name else ""
     on = "the native mesh" if cortex.mesh == NATIVE else cortex.mesh
     files = []
-    flatmaps = (("flat_accuracy", plot_cortex_accuracy, "prediction accuracy (test r)"),
+    flatmaps = (("flat_accuracy", _plot_cortex_accuracy, "prediction accuracy (test r)"),
                 ("flat_best_layer", plot_cortex_layer, "best space per vertex"))
     for stem, draw, label in flatmaps if flat else ():
         fig = draw(cortex, mesh, title=f"{prefix}{label} on {on} (left | right hemisphere)")
@@ -315,10 +315,10 @@ def write_cortex_figures(cortex: CortexData, mesh: dict[str, Hemisphere], out: s
     if not inflated:
         return files
     data = cortex.data
-    surf = inflated_values(cortex, {h: len(mesh[h].flat) for h in HEMIS})
+    surf = _inflated_values(cortex, {h: len(mesh[h].flat) for h in HEMIS})
     maps = brain.BrainMaps(space=cortex.mesh, how=cortex.source, test_r=None, best_space=None, drawn=data.stationary,
                            spaces=list(data.spaces), vmax=accuracy_vmax(data.test_r))
-    fsaverage = inflated_surfaces(mesh) if mesh["left"].inflated is not None else brain.fsaverage5()
+    fsaverage = _inflated_surfaces(mesh) if mesh["left"].inflated is not None else brain.fsaverage5()
     for which in brain.MAPS:
         fig = brain.plot_surface(maps, which, surf=surf, fsaverage=fsaverage,
                                  title=f"{prefix}{'test r' if which == 'test_r' else 'best space'} on the inflated "
@@ -358,7 +358,7 @@ def write_flat_cortex(data: FlatmapData, study, out: str | Path, name: str = "")
         cortex = study_cortex(data, study.voxels["hemi"], study.voxels["vertex"], study.mesh)
     else:
         cortex = projected_cortex(data, study, mesh, how)
-    files = write_cortex_figures(cortex, mesh, out, name=name)
+    files = _write_cortex_figures(cortex, mesh, out, name=name)
     print(f"cortex flatmaps ({cortex.source}): {', '.join(files)}")
     return {"mesh": cortex.mesh, "source": cortex.source, "files": files, "n_vertices": int(len(cortex.vertex))}
 
@@ -384,7 +384,7 @@ def write_native_cortex(data: FlatmapData, study, out: str | Path, name: str = "
     missing = brain.without_nilearn("inflated views")
     if missing:
         record["inflated_skipped"] = missing["skipped"]
-    files = write_cortex_figures(cortex, native.hemispheres, out, name=name, flat=native.has_flat,
+    files = _write_cortex_figures(cortex, native.hemispheres, out, name=name, flat=native.has_flat,
                                  inflated=not missing)
     if files:
         print(f"cortex figures ({cortex.source}, native mesh): {', '.join(files)}")

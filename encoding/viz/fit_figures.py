@@ -76,7 +76,7 @@ def load_fit_and_study(fit: str | Path, study: str | Path | None = None) -> FitA
     return FitAndStudy(fit_dir, study_path, study_obj)
 
 
-def write_flatmaps(tmp: Path, data: FlatmapData, name: str) -> None:
+def _write_flatmaps(tmp: Path, data: FlatmapData, name: str) -> None:
     """``accuracy_map`` and ``layer_map``, each as PNG and SVG."""
     accuracy = plot_accuracy_map(data, title=f"{name}: prediction accuracy (test r)")
     accuracy.savefig(tmp / "accuracy_map.png", dpi=150)
@@ -95,7 +95,7 @@ def _layer_code_map(data: FlatmapData, codes: dict[str, int]) -> np.ndarray:
     return np.array([codes.get(s, 0) for s in data.best_space], dtype=np.int16)
 
 
-def write_nifti_maps(tmp: Path, data: FlatmapData, study: Study, codes: dict[str, int]) -> dict[str, str]:
+def _write_nifti_maps(tmp: Path, data: FlatmapData, study: Study, codes: dict[str, int]) -> dict[str, str]:
     """Test r and the best space as NIfTI volumes on the study mask's grid; figures.json's ``nifti`` (empty
     without a mask)."""
     if study.mask is None:
@@ -107,7 +107,7 @@ def write_nifti_maps(tmp: Path, data: FlatmapData, study: Study, codes: dict[str
     return {"accuracy_map.nii.gz": "test r, NaN outside the fitted voxels", "layer_map.nii.gz": LAYER_CODE_NOTE}
 
 
-def write_gifti_maps(tmp: Path, data: FlatmapData, study: Study, codes: dict[str, int]) -> dict[str, str]:
+def _write_gifti_maps(tmp: Path, data: FlatmapData, study: Study, codes: dict[str, int]) -> dict[str, str]:
     """Test r and the best space as GIFTI maps, one per hemisphere; figures.json's ``gifti`` (empty off a
     surface study)."""
     if study.mesh is None:
@@ -120,7 +120,7 @@ def write_gifti_maps(tmp: Path, data: FlatmapData, study: Study, codes: dict[str
             for p in written}
 
 
-def write_partition_maps(tmp: Path, data: FlatmapData, fit_dir: FitDirectory, name: str) -> dict | None:
+def _write_partition_maps(tmp: Path, data: FlatmapData, fit_dir: FitDirectory, name: str) -> dict | None:
     """Write the unique-variance maps and the adds-most map (PNG, SVG); figures.json's ``partition`` (None
     unless the fit is ``--joint``)."""
     spaces, unique = unique_r2(fit_dir, data.stationary)
@@ -139,7 +139,7 @@ def write_partition_maps(tmp: Path, data: FlatmapData, fit_dir: FitDirectory, na
             | {"none": int((data.stationary & (best < 0)).sum())}}
 
 
-def figures_summary(loaded: FitAndStudy, data: FlatmapData, codes: dict[str, int], nifti: dict,
+def _figures_summary(loaded: FitAndStudy, data: FlatmapData, codes: dict[str, int], nifti: dict,
                     gifti: dict) -> dict:
     """figures.json's entries about the fit and its maps (the views are added as they are drawn)."""
     return {
@@ -189,16 +189,16 @@ def write_figures(fit: str | Path, out: str | Path, study: str | Path | None = N
     data = flatmap_data(loaded.fit, loaded.study.voxels["x"], loaded.study.voxels["y"], rois=loaded.study.rois)
     name = loaded.fit.path.resolve().name
     with atomic_directory(out, force=force) as tmp:
-        write_flatmaps(tmp, data, name)
+        _write_flatmaps(tmp, data, name)
         codes = layer_codes(data)
-        nifti = write_nifti_maps(tmp, data, loaded.study, codes)
-        gifti = write_gifti_maps(tmp, data, loaded.study, codes)
-        summary = figures_summary(loaded, data, codes, nifti, gifti)
+        nifti = _write_nifti_maps(tmp, data, loaded.study, codes)
+        gifti = _write_gifti_maps(tmp, data, loaded.study, codes)
+        summary = _figures_summary(loaded, data, codes, nifti, gifti)
         # glass brain, slices, surface: MNI152 studies, with nilearn
         summary["brain"] = write_brain_figures(data, loaded.study, tmp, name=name)
         # the fsaverage5 flat patch: surface and MNI152 studies
         summary["cortex"] = write_flat_cortex(data, loaded.study, tmp, name=name)
-        summary["partition"] = write_partition_maps(tmp, data, loaded.fit, name)
+        summary["partition"] = _write_partition_maps(tmp, data, loaded.fit, name)
         (tmp / "figures.json").write_text(json.dumps(summary, indent=2) + "\n")
     partition = summary["partition"]
     print(f"wrote {out}: accuracy_map and layer_map (.png, .svg{', .nii.gz' if nifti else ''})"

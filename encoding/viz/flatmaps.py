@@ -126,7 +126,7 @@ def roi_label_positions(x: np.ndarray, y: np.ndarray, roi: np.ndarray, rois: lis
     return spots
 
 
-def draw_flatmap(ax, data: FlatmapData, colors: np.ndarray) -> None:
+def _draw_flatmap(ax, data: FlatmapData, colors: np.ndarray) -> None:
     """Voxel squares, ROI outlines and labels on ``ax`` (equal aspect, no axes)."""
     from matplotlib import patheffects
     from matplotlib.collections import PolyCollection
@@ -170,7 +170,7 @@ def plot_accuracy_map(data: FlatmapData, title: str = ""):
 
     vmax = accuracy_vmax(data.test_r)
     fig, ax = _figure(data)
-    draw_flatmap(ax, data, accuracy_colors(data.test_r, data.stationary, vmax))
+    _draw_flatmap(ax, data, accuracy_colors(data.test_r, data.stationary, vmax))
     mappable = ScalarMappable(Normalize(0.0, vmax), matplotlib.colormaps[ACCURACY_CMAP])
     bar = fig.colorbar(mappable, ax=ax, shrink=0.8, pad=0.01)
     bar.set_label("prediction accuracy (test r)")
@@ -199,7 +199,7 @@ def layer_legend(ax, data: FlatmapData, unit: str = "voxels", anchor: float = 1.
 def plot_layer_map(data: FlatmapData, title: str = ""):
     """Figure: best space per voxel (discrete colours, legend), opacity = accuracy."""
     fig, ax = _figure(data)
-    draw_flatmap(ax, data, layer_colors(data))
+    _draw_flatmap(ax, data, layer_colors(data))
     layer_legend(ax, data, "voxels")
     ax.set_title(f"{title or 'Best layer per voxel'}\n(opacity = test r / {data.r_cutoff:.3f}, opaque = significant)")
     return fig
@@ -224,7 +224,7 @@ def unique_vmax(unique: np.ndarray) -> float:
     return scale_top(float(np.percentile(finite, 99)) if finite.size else 0.0)
 
 
-def unique_colors(values: np.ndarray, stationary: np.ndarray, vmax: float) -> np.ndarray:
+def _unique_colors(values: np.ndarray, stationary: np.ndarray, vmax: float) -> np.ndarray:
     """RGBA per voxel: unique R^2 on :data:`UNIQUE_CMAP` over [-vmax, vmax]; grey where not fitted."""
     return accuracy_colors((values + vmax) / 2, stationary & np.isfinite(values), vmax, cmap=UNIQUE_CMAP)
 
@@ -242,7 +242,7 @@ def plot_unique_map(data: FlatmapData, values: np.ndarray, space: str, vmax: flo
     from matplotlib.colors import Normalize
 
     fig, ax = _figure(data)
-    draw_flatmap(ax, data, unique_colors(values, data.stationary, vmax))
+    _draw_flatmap(ax, data, _unique_colors(values, data.stationary, vmax))
     bar = fig.colorbar(ScalarMappable(Normalize(-vmax, vmax), matplotlib.colormaps[UNIQUE_CMAP]), ax=ax, shrink=0.8,
                        pad=0.01, extend="both")
     bar.set_label(f"unique test R² of {space} (grey: not fitted)")
@@ -262,7 +262,7 @@ def plot_adds_most_map(data: FlatmapData, spaces: list[str], unique: np.ndarray,
     for k, space in enumerate(spaces):
         colors[best == k] = palette[order.index(space)]
     fig, ax = _figure(data)
-    draw_flatmap(ax, data, colors)
+    _draw_flatmap(ax, data, colors)
     handles = [Patch(color=palette[order.index(s)], label=f"{s} ({int((best == k).sum())})") for k, s in enumerate(spaces)]
     handles += [Patch(color=NOTHING_ADDS, label=f"none > 0 ({int((data.stationary & (best < 0)).sum())})"),
                 Patch(color=NOT_FITTED_GREY, label="not fitted")]

@@ -172,7 +172,7 @@ def plot_glass(maps: BrainMaps, which: str, title: str = ""):
     return fig
 
 
-def slice_coords(maps: BrainMaps, n: int = 6) -> list[float]:
+def _slice_coords(maps: BrainMaps, n: int = 6) -> list[float]:
     """Axial slice positions (mm) through the drawn voxels: up to ``n``, evenly over their z range."""
     volume = np.asarray(maps.best_space.dataobj) > 0
     k = np.unique(np.nonzero(volume)[2])
@@ -183,7 +183,7 @@ def slice_coords(maps: BrainMaps, n: int = 6) -> list[float]:
     return [float((affine @ np.array([0.0, 0.0, kk, 1.0]))[2]) for kk in chosen]
 
 
-def plot_slices(maps: BrainMaps, which: str, title: str = ""):
+def _plot_slices(maps: BrainMaps, which: str, title: str = ""):
     """Figure: axial slices through the drawn voxels, on the MNI152 template."""
     from matplotlib.figure import Figure
     from nilearn import plotting
@@ -191,7 +191,7 @@ def plot_slices(maps: BrainMaps, which: str, title: str = ""):
     s = _scale(maps, which)
     fig = Figure(figsize=(12, 3.0))
     plotting.plot_stat_map(s["img"], figure=fig, axes=(0.0, 0.0, 0.9, 0.88), display_mode="z",
-                           cut_coords=slice_coords(maps), colorbar=False, cmap=s["cmap"], vmin=s["vmin"],
+                           cut_coords=_slice_coords(maps), colorbar=False, cmap=s["cmap"], vmin=s["vmin"],
                            vmax=s["vmax"], threshold=s["threshold"], symmetric_cbar=False, black_bg=False,
                            resampling_interpolation="nearest", draw_cross=False)
     _colorbar(fig, maps, which)
@@ -298,7 +298,7 @@ def write_brain_figures(data: FlatmapData, study: Study, out: str | Path, name: 
     files = []
     for which in MAPS:
         label = "prediction accuracy (test r)" if which == "test_r" else "best space per voxel"
-        for view, draw in (("glass", plot_glass), ("slices", plot_slices), ("surface", plot_surface)):
+        for view, draw in (("glass", plot_glass), ("slices", _plot_slices), ("surface", plot_surface)):
             kwargs = {"surf": surf, "fsaverage": fsaverage} if view == "surface" else {}
             fig = draw(maps, which, title=f"{prefix}{label}, {view} ({space})", **kwargs)
             path = out / f"brain_{view}_{which}.png"

@@ -155,7 +155,7 @@ def get_protocol(name: str) -> Protocol:
     return PROTOCOLS[name]
 
 
-def apply_protocol(budget: Budget, protocol: Protocol) -> Budget:
+def _apply_protocol(budget: Budget, protocol: Protocol) -> Budget:
     """The budget with the protocol's learning rates and batch sizes (digit pretraining and finetuning).
 
     A budget is a number of pairs (and of labelled examples): a protocol with
@@ -180,7 +180,7 @@ def get_budget(name: str, protocol: Protocol | None = None, **overrides) -> Budg
     bad = [k for k, v in changes.items() if isinstance(v, (int, float)) and not isinstance(v, bool) and v <= 0]
     if bad:
         raise InputError(f"budget values must be positive: {', '.join(bad)}")
-    base = BUDGETS[name] if protocol is None else apply_protocol(BUDGETS[name], protocol)
+    base = BUDGETS[name] if protocol is None else _apply_protocol(BUDGETS[name], protocol)
     return replace(base, **changes)
 
 

@@ -78,7 +78,7 @@ def _find(directory: Path, stems: tuple[str, ...]) -> Path | None:
     return None
 
 
-def find_idx_files(directory: str | Path) -> dict[str, Path] | None:
+def _find_idx_files(directory: str | Path) -> dict[str, Path] | None:
     """The four MNIST IDX files in ``directory`` (or torchvision's ``MNIST/raw``), else None."""
     directory = Path(directory)
     found = {key: _find(directory, stems) for key, stems in _STEMS.items()}
@@ -98,7 +98,7 @@ def _check(images: np.ndarray, labels: np.ndarray, path: Path) -> tuple[np.ndarr
 def load_mnist_idx(directory: str | Path) -> DigitData:
     """Read MNIST from its four IDX files; :class:`InputError` names what is missing."""
     directory = Path(directory)
-    files = find_idx_files(directory)
+    files = _find_idx_files(directory)
     if files is None:
         missing = [stems[0] for key, stems in _STEMS.items() if _find(directory, stems) is None]
         raise InputError(f"no MNIST IDX files {', '.join(missing)} (gzipped or not)", directory)
@@ -110,7 +110,7 @@ def load_mnist_idx(directory: str | Path) -> DigitData:
     )
 
 
-def download_mnist(root: str | Path) -> DigitData:
+def _download_mnist(root: str | Path) -> DigitData:
     """torchvision's MNIST download into ``root`` (needs a network)."""
     from torchvision.datasets import MNIST
 
@@ -163,12 +163,12 @@ def load_digit_data(mnist: str | Path | None = None, download: bool = False) -> 
     if mnist is None:
         return sklearn_digits()
     mnist = Path(mnist)
-    if find_idx_files(mnist) is not None:
+    if _find_idx_files(mnist) is not None:
         return load_mnist_idx(mnist)
     if not download:
         return load_mnist_idx(mnist)  # raises, naming the missing files
     try:
-        return download_mnist(mnist)
+        return _download_mnist(mnist)
     except InputError as exc:
         data = sklearn_digits()
         data.note = f"{data.note}; MNIST download failed: {exc}"

@@ -115,7 +115,7 @@ def make_digit_pairs(images: torch.Tensor, motion: DigitMotion) -> DigitPairs:
     return DigitPairs(a=images, b=b, motion=motion, labels=motion.labels(), close=is_close(motion))
 
 
-def sample_motion(n: int, generator: torch.Generator, close: bool = False) -> DigitMotion:
+def _sample_motion(n: int, generator: torch.Generator, close: bool = False) -> DigitMotion:
     """Uniform shifts in [-3, 3] and rotations in [-30, 30) degrees (``close``: within the slowness limits)."""
     s = CLOSE_SHIFT if close else MAX_SHIFT
     r = CLOSE_ROTATION if close else MAX_ROTATION
@@ -140,10 +140,10 @@ def sample_digit_pairs(
     the motion itself, so a far draw that happens to be small counts as close.
     """
     idx = torch.randint(0, images.shape[0], (n,), generator=generator)
-    motion = sample_motion(n, generator)
+    motion = _sample_motion(n, generator)
     if close_fraction:
         n_close = int(round(n * close_fraction))
-        near = sample_motion(n_close, generator, close=True)
+        near = _sample_motion(n_close, generator, close=True)
         motion = DigitMotion(
             tx=torch.cat([near.tx, motion.tx[n_close:]]),
             ty=torch.cat([near.ty, motion.ty[n_close:]]),

@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 
-def filter_grid(weight: torch.Tensor, columns: int | None = None, pad: int = 1) -> np.ndarray:
+def _filter_grid(weight: torch.Tensor, columns: int | None = None, pad: int = 1) -> np.ndarray:
     """Tile conv1 weights (K, C, h, w), C in {1, 3}, into one RGB image in [0, 1].
 
     Each filter is scaled on its own (min-max) so that the pattern, not the
@@ -37,7 +37,7 @@ def save_filter_figure(weight: torch.Tensor, path: str | Path, title: str, scale
     """Write the conv1 grid as a PNG (nearest-neighbour upsampled by ``scale``)."""
     from matplotlib.figure import Figure  # no pyplot: no backend chosen, no global figure state
 
-    grid = filter_grid(weight)
+    grid = _filter_grid(weight)
     grid = np.kron(grid, np.ones((scale, scale, 1)))
     path = Path(path)
     fig = Figure(figsize=(grid.shape[1] / 100 + 0.2, grid.shape[0] / 100 + 0.5), dpi=100)

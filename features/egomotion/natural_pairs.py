@@ -127,7 +127,7 @@ def footprint_radius(crop_size: int, ranges: CameraRanges) -> float:
     return ranges.shift * crop_size * math.sqrt(2.0) + half * ranges.zoom  # zoom-out shows more
 
 
-def sample_camera_motion(n: int, crop_size: int, generator: torch.Generator, ranges: CameraRanges = CameraRanges()) -> CameraMotion:
+def _sample_camera_motion(n: int, crop_size: int, generator: torch.Generator, ranges: CameraRanges = CameraRanges()) -> CameraMotion:
     """Uniform pan and roll, log-uniform zoom, within ``ranges``."""
 
     def u(k: int) -> torch.Tensor:
@@ -187,7 +187,7 @@ def sample_camera_pairs(
     margin = scale * radius
     cx = margin + torch.rand(n, generator=generator, dtype=torch.float64) * ((w - 1) - 2 * margin)
     cy = margin + torch.rand(n, generator=generator, dtype=torch.float64) * ((h - 1) - 2 * margin)
-    motion = sample_camera_motion(n, crop_size, generator, ranges)
+    motion = _sample_camera_motion(n, crop_size, generator, ranges)
     return make_camera_pairs(photos, idx, torch.stack([cx, cy], 1), scale, motion, crop_size, ranges)
 
 

@@ -94,11 +94,11 @@ def natural_siamese(crop_size: int, top: str | None = "concat") -> SiameseNet:
     if top != "concat":
         raise ValueError(f"unknown top network {top!r} (choose from {', '.join(NATURAL_TOPS)})")
     c, h, w = output_shape(base, (3, crop_size, crop_size))
-    tcnn = build_network(NATURAL_TCNN, (2 * c, h, w), heads=NATURAL_HEADS, defaults=natural_tcnn_defaults(h))
+    tcnn = build_network(NATURAL_TCNN, (2 * c, h, w), heads=NATURAL_HEADS, defaults=_natural_tcnn_defaults(h))
     return SiameseNet(base, he_init(tcnn))
 
 
-def natural_tcnn_defaults(conv5_size: int) -> LayerDefaults:
+def _natural_tcnn_defaults(conv5_size: int) -> LayerDefaults:
     """The seed's stride-2 TCNN convolutions for 227-pixel crops (13x13 conv5); stride 1 below 9x9.
 
     The fully connected layer reads the motion off *where* features moved

@@ -73,7 +73,7 @@ def write_table_csv(rows: list[TableRow], path: str | Path) -> None:
             writer.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in row.to_dict().items()})
 
 
-def read_table_csv(path: str | Path) -> list[TableRow]:
+def _read_table_csv(path: str | Path) -> list[TableRow]:
     with open(path, newline="") as fh:
         return [
             TableRow(r["method"], int(r["n_labels"]), float(r["error_mean"]), float(r["error_sd"]), int(r["runs"]),

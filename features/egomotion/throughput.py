@@ -43,7 +43,7 @@ def cpu_kind(flags: set[str]) -> str:
     return "avx2"
 
 
-def expected_rate(kind: str, dtype: str, channels_last: bool) -> float | None:
+def _expected_rate(kind: str, dtype: str, channels_last: bool) -> float | None:
     """The bench's digit rate for this CPU kind and precision, or None where it was never measured."""
     return BENCH_DIGIT_RATES.get((kind, dtype, channels_last))
 
@@ -96,7 +96,7 @@ class ThroughputLog:
     def __post_init__(self) -> None:
         self.kind = cpu_kind(set(cpu_flags()))
         same_setup = (self.pairs_per_iteration, self.threads) == (BENCH_BATCH, BENCH_THREADS)
-        self.expected = expected_rate(self.kind, self.dtype, self.channels_last) if same_setup else None
+        self.expected = _expected_rate(self.kind, self.dtype, self.channels_last) if same_setup else None
         self.start(0)
 
     def start(self, iteration: int) -> None:

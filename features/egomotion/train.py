@@ -105,12 +105,12 @@ def halving_lr(optimizer: torch.optim.Optimizer, base_lr: float, iteration: int,
         group["lr"] = lr
 
 
-def constant_lr(optimizer: torch.optim.Optimizer, base_lr: float, iteration: int, iterations: int) -> None:
+def _constant_lr(optimizer: torch.optim.Optimizer, base_lr: float, iteration: int, iterations: int) -> None:
     for group in optimizer.param_groups:
         group["lr"] = base_lr
 
 
-SCHEDULES = {"warmup-step": step_lr, "halving": halving_lr, "constant": constant_lr}
+SCHEDULES = {"warmup-step": step_lr, "halving": halving_lr, "constant": _constant_lr}
 
 
 def make_optimizer(params, lr: float, name: str = "adam") -> torch.optim.Optimizer:
@@ -264,7 +264,7 @@ def _accuracies(logits: dict[str, torch.Tensor], labels: dict[str, torch.Tensor]
     return {f"acc_{k}": float((v.argmax(1) == labels[k]).float().mean()) for k, v in logits.items()}
 
 
-def slowness_step(net: SiameseNet, a: torch.Tensor, b: torch.Tensor, close: torch.Tensor, margin: float
+def _slowness_step(net: SiameseNet, a: torch.Tensor, b: torch.Tensor, close: torch.Tensor, margin: float
                   ) -> tuple[torch.Tensor, dict]:
     """The contrastive slowness loss of one batch of pairs, and the mean feature distance of close and far pairs."""
     fa, fb = net.pair_features(a, b)
@@ -314,7 +314,7 @@ def pretrain_digits(
                     logits = net(a, b)
                     labels = {k: v.to(device) for k, v in pairs.labels.items()}
                     return egomotion_loss(logits, labels), _accuracies(logits, labels)
-                return slowness_step(net, a, b, pairs.close.to(device), margin)
+                return _slowness_step(net, a, b, pairs.close.to(device), margin)
 
         start = time.perf_counter()
         history = train_loop(net, step, iterations, lr, f"pretrain {name}", loop, (generator,), device)
@@ -379,7 +379,7 @@ def pretrain_natural(
                 far = (~close).nonzero().flatten()
                 b = b.clone()
                 b[far] = b[far.roll(1)]  # a view of another pair: another photo, or another place in it
-                return slowness_step(net, a, b, close, margin)
+                return _slowness_step(net, a, b, close, margin)
 
         start = time.perf_counter()
         history = train_loop(net, step, iterations, lr, f"pretrain natural {name}", loop, (generator,), device)
@@ -394,6 +394,6 @@ def pretrain_natural(
     return PretrainResult(name, "natural", net, history, seconds, iterations * batch_size, config)
 
 
-def config_dict(obj) -> dict:
+def _config_dict(obj) -> dict:
     """Dataclass -> dict, for JSON sidecars."""
     return asdict(obj)

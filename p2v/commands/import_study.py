@@ -96,7 +96,7 @@ def dataset_parser(dataset: str) -> argparse.ArgumentParser:
                        help="a subset, e.g. 1-8,12 (default: every session of the trial table)")
         p.add_argument("--zscore-sessions", action="store_true",
                        help="z-score each voxel over each session's trials (recorded in study.json)")
-        p.set_defaults(func=run_nsd)
+        p.set_defaults(func=_run_nsd)
     elif dataset == "things-fmri":
         p = argparse.ArgumentParser(prog="p2v import things-fmri", description="THINGS-fMRI's single-trial tables "
                                     "(THINGS-data betas_csv) -> a study directory (docs/datasets.md)")
@@ -108,7 +108,7 @@ def dataset_parser(dataset: str) -> argparse.ArgumentParser:
                             "(their union)")
         p.add_argument("--images", type=Path, default=None,
                        help="the THINGS images, one folder per concept (default: ROOT/images)")
-        p.set_defaults(func=run_things)
+        p.set_defaults(func=_run_things)
     else:
         raise ValueError(f"no dataset {dataset!r} (known: {', '.join(DATASETS)})")
     p.add_argument("--image-size", type=int, default=None, help=IMAGE_SIZE_HELP)
@@ -126,7 +126,7 @@ def _common(args) -> dict:
                 name=args.name, **size)
 
 
-def run_nsd(args) -> int:
+def _run_nsd(args) -> int:
     """``p2v import nsd``."""
     from encoding.io.nsd import import_nsd
 
@@ -135,7 +135,7 @@ def run_nsd(args) -> int:
     return 0
 
 
-def run_things(args) -> int:
+def _run_things(args) -> int:
     """``p2v import things-fmri``."""
     from encoding.io.things_fmri import import_things_fmri
 

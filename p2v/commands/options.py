@@ -18,7 +18,7 @@ def add_dask(parser: argparse.ArgumentParser) -> None:
                         help="run on a local Dask cluster of N worker processes")
 
 
-def add_space(parser: argparse.ArgumentParser) -> None:
+def _add_space(parser: argparse.ArgumentParser) -> None:
     """``--space sheet|fsaverage5``: where a synthetic study's voxels sit."""
     parser.add_argument("--space", default="sheet", choices=["sheet", "fsaverage5"],
                         help="where the voxels sit: sheet (a flat synthetic sheet, default) or fsaverage5 (vertices "
@@ -33,7 +33,7 @@ def add_preset(parser: argparse.ArgumentParser, weights_help: str | None = None)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--weights", default="random", help=weights_help)
     parser.add_argument("--device", default="cpu")
-    add_space(parser)
+    _add_space(parser)
 
 
 def add_force(parser: argparse.ArgumentParser) -> None:

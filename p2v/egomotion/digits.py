@@ -168,9 +168,9 @@ def finetune_digits_command(settings: FinetuneSettings, found: list[tuple[Path, 
     precision = run_precision(budget, settings.device, settings.fast, settings.compute_dtype)
     say(f"protocol: {protocol.name}: {protocol.note}")
     say(f"precision: {precision.describe()}")
-    digits = digit_sets(settings, found)
-    bases = pretrained_bases(found, settings.scratch)
-    trainings = finetune_trainings(settings.iterations, budget, protocol, digits.n_labels)
+    digits = _digit_sets(settings, found)
+    bases = _pretrained_bases(found, settings.scratch)
+    trainings = _finetune_trainings(settings.iterations, budget, protocol, digits.n_labels)
     training_record = {str(n): asdict(t) for n, t in trainings.items()}
     iterations = ", ".join(f"{n}: {t.iterations}" for n, t in trainings.items())
     say(f"finetuning {', '.join(bases.nets)}, {settings.runs} runs, iterations by label budget {iterations} (every "
@@ -178,12 +178,12 @@ def finetune_digits_command(settings: FinetuneSettings, found: list[tuple[Path, 
     resume_key = _resume_key(settings, found, digits, training_record, precision, list(bases.nets))
     with resumable_directory(settings.out, resume_key, force=settings.force) as work:
         progress_file = work / "runs.json"
-        done = runs_done(progress_file)
+        done = _runs_done(progress_file)
         start = time.perf_counter()
         runs = finetune_digits(
             bases.nets, digits.data.train_images, digits.data.train_labels, digits.test_images, digits.test_labels,
             trainings, settings.runs, seed=settings.seed, device=settings.device, precision=precision,
-            progress=not settings.quiet, done=done, on_run=run_recorder(progress_file, done),
+            progress=not settings.quiet, done=done, on_run=_run_recorder(progress_file, done),
         )
         seconds = time.perf_counter() - start + sum(r.seconds for r in done.values())
         write_csv(work / "finetune.csv", [r.to_dict() for r in runs])
@@ -198,11 +198,11 @@ def finetune_digits_command(settings: FinetuneSettings, found: list[tuple[Path, 
             "seconds": seconds,
         })
         progress_file.unlink()
-    say_errors(runs, list(bases.nets), digits.n_labels)
+    _say_errors(runs, list(bases.nets), digits.n_labels)
     say(f"wrote {settings.out}")
 
 
-def digit_sets(settings: FinetuneSettings, found: list[tuple[Path, dict]]) -> DigitSets:
+def _digit_sets(settings: FinetuneSettings, found: list[tuple[Path, dict]]) -> DigitSets:
     """Load the digits; note (and say) a pretraining on other data, label budgets that do not fit, a test limit."""
     from features.egomotion.digits_data import allowed_budgets, load_digit_data
 
@@ -228,7 +228,7 @@ def digit_sets(settings: FinetuneSettings, found: list[tuple[Path, dict]]) -> Di
     return DigitSets(data, test_x, test_y, n_labels, skipped, notes)
 
 
-def pretrained_bases(found: list[tuple[Path, dict]], scratch: bool) -> PretrainedBases:
+def _pretrained_bases(found: list[tuple[Path, dict]], scratch: bool) -> PretrainedBases:
     """Each pretrained BCNN loaded, in the table's method order, after ``scratch`` (None) when asked for."""
     from features.egomotion.networks import digit_bcnn
     from features.egomotion.table import METHOD_ORDER
@@ -247,7 +247,7 @@ def pretrained_bases(found: list[tuple[Path, dict]], scratch: bool) -> Pretraine
     return PretrainedBases(nets, seconds)
 
 
-def finetune_trainings(iterations: int | None, budget, protocol, n_labels: list[int]) -> dict:
+def _finetune_trainings(iterations: int | None, budget, protocol, n_labels: list[int]) -> dict:
     """The training of each label budget: exactly ``iterations`` when given, else the budget's rule (more
     iterations for larger labelled sets: :func:`features.egomotion.budgets.finetune_iterations`)."""
     from features.egomotion.digits_evaluate import Training
@@ -270,7 +270,7 @@ def _resume_key(settings: FinetuneSettings, found: list[tuple[Path, dict]], digi
             "pretrained_sha256": {i["method"]: file_sha256(f / "bcnn.pt") for f, i in found}}
 
 
-def runs_done(progress_file: Path) -> dict:
+def _runs_done(progress_file: Path) -> dict:
     """The runs an earlier, interrupted run of the command finished, by ``(method, n_labels, run)``."""
     from features.egomotion.digits_evaluate import FinetuneRun
 
@@ -281,7 +281,7 @@ def runs_done(progress_file: Path) -> dict:
     return done
 
 
-def run_recorder(progress_file: Path, done: dict):
+def _run_recorder(progress_file: Path, done: dict):
     """A callback that adds each finished run to ``progress_file`` (after those in ``done``), atomically."""
     finished = list(done.values())
 
@@ -293,7 +293,7 @@ def run_recorder(progress_file: Path, done: dict):
     return record
 
 
-def say_errors(runs: list, methods: list[str], n_labels: list[int]) -> None:
+def _say_errors(runs: list, methods: list[str], n_labels: list[int]) -> None:
     """One line per method: its mean test error at each label budget."""
     for m in methods:
         errs = {n: np.mean([r.error for r in runs if r.method == m and r.n_labels == n]) for n in n_labels}

@@ -23,7 +23,7 @@ from p2v.egomotion.files import find_weights, say, write_csv, write_json
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.+-]*$")
 
 
-def parse_net(spec: str) -> tuple[str, Path]:
+def _parse_net(spec: str) -> tuple[str, Path]:
     """``NAME=PATH`` -> (name, the caffenet.pt it names: ``files.find_weights``, so a method folder counts)."""
     name, sep, path = spec.partition("=")
     if not sep or not name or not path:
@@ -47,13 +47,13 @@ def _sizes(text: str) -> list[float]:
     return sizes
 
 
-def check_inputs(a) -> tuple[list[tuple[str, Path]], list[float]]:
+def _check_inputs(a) -> tuple[list[tuple[str, Path]], list[float]]:
     """Every cheap check, before any network is loaded or image read."""
     from features.egomotion.correspondences import MARGIN, WARP_PHOTOS
 
     if Path(a.out).exists() and not a.force:
         raise InputError("already exists; pass --force to overwrite", a.out)
-    nets = [parse_net(s) for s in a.net or []]
+    nets = [_parse_net(s) for s in a.net or []]
     names = [n for n, _ in nets] + (["random"] if a.random else [])
     if not names:
         raise InputError("no network: give --net NAME=PATH (a caffenet.pt) and/or --random")
@@ -80,7 +80,7 @@ def keypoints_command(a) -> None:
     from features.egomotion import keypoints as kp
     from features.egomotion.keypoints_figure import save_keypoint_figure
 
-    nets, sizes = check_inputs(a)
+    nets, sizes = _check_inputs(a)
     device = str(resolve_device(a.device))
     started = time.perf_counter()
     trunks = [kp.caffenet_file_trunk(name, path) for name, path in nets]

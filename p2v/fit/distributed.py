@@ -270,7 +270,7 @@ class SpaceInfo:
     seconds: float
 
 
-def describe_space(bases: SpaceBases) -> SpaceInfo:
+def _describe_space(bases: SpaceBases) -> SpaceInfo:
     return SpaceInfo(bases.solver, bases.n_features, bases.seconds)
 
 
@@ -379,7 +379,7 @@ class _Graph:
                               for i, b in enumerate(batches)]
         # reductions run on the cluster: the client receives A numbers and a summary per space
         self.submit("sums", space, 0, score_sums, *self.scores[space], light=True)
-        self.submit("info", space, 0, describe_space, self.bases[space], light=True)
+        self.submit("info", space, 0, _describe_space, self.bases[space], light=True)
 
     def run(self, batches, grid, alpha_per_voxel: bool, progress) -> tuple[dict[str, SpaceInfo], dict[str, list[BatchFit]]]:
         """Gather results as they complete; submit a space's refits when its score sums arrive."""

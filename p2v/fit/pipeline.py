@@ -275,7 +275,7 @@ VOLUME_COLUMNS = ("test_r", "cv_r", "p_value", "significant", "explained_varianc
 VOLUME_PREFIXES = ("unique_r2__",)
 
 
-def volume_columns(table: dict) -> list[str]:
+def _volume_columns(table: dict) -> list[str]:
     return [c for c in table if c in VOLUME_COLUMNS or c.startswith(VOLUME_PREFIXES)]
 
 
@@ -291,7 +291,7 @@ def _as_float(column) -> np.ndarray:
     return out
 
 
-def write_volumes(tmp: Path, study: Study, table: dict, spaces: list[str]) -> dict:
+def _write_volumes(tmp: Path, study: Study, table: dict, spaces: list[str]) -> dict:
     """Every per-voxel measure as a NIfTI on the study mask's grid (GIFTI per hemisphere on a surface study's
     mesh); ``best_space`` as codes named in a JSON side-car.
 
@@ -299,7 +299,7 @@ def write_volumes(tmp: Path, study: Study, table: dict, spaces: list[str]) -> di
     """
     from encoding.io.gifti import write_map
 
-    for column in volume_columns(table):
+    for column in _volume_columns(table):
         write_map(_as_float(table[column]), study, tmp, column, fill=np.nan)  # outside the mask: no data
     codes = {s: k + 1 for k, s in enumerate(spaces)}
     write_map(np.array([codes.get(s, 0) for s in table["best_space"]], dtype=float), study, tmp, "best_space")
@@ -314,7 +314,7 @@ def write_fit_directory(out: Path, study: Study, table: dict, model: ModelFit, m
     with atomic_directory(out, force=force) as tmp:
         write_tsv(tmp / "voxels.tsv", table)
         if study.mask is not None or study.mesh is not None:
-            meta["best_space_codes"] = write_volumes(tmp, study, table, model.spaces)
+            meta["best_space_codes"] = _write_volumes(tmp, study, table, model.spaces)
         meta["timings"]["total_s"] = round(time.perf_counter() - t0, 3)
         (tmp / "fit.json").write_text(json.dumps(meta, indent=2) + "\n")
 
