@@ -51,3 +51,30 @@ def test_each_label_budget_trains_every_method_for_its_own_iterations(monkeypatc
         (m, n, t.iterations) for m in ("scratch", "egomotion") for n, t in trainings.items()
     }
     assert all(np.isfinite(r.train_error) for r in runs)
+
+
+@pytest.mark.parametrize("scratch", [False, True])
+def test_a_checkpoint_is_the_shorter_run_itself(scratch):
+    # bench/egomotion_fit.py reads every iteration count off one run: under the constant schedule the errors after
+    # i iterations of a longer run must be those of a run of i iterations (same seed), exactly
+    data = sklearn_digits()
+    x, y = data.train_images[:60], data.train_labels[:60]
+    xt, yt = data.test_images[:40], data.test_labels[:40]
+    if scratch:
+        def fit(iterations, checkpoints=()):
+            return evaluate.train_scratch(x, y, xt, yt, Training(iterations, 16, 0.01, "sgd", "constant"), 3,
+                                          checkpoints=checkpoints)
+    else:
+        base = digit_bcnn()
+        f, ft = evaluate.extract_features(base, x), evaluate.extract_features(base, xt)
+        f, ft = f / f.square().mean().sqrt(), ft / f.square().mean().sqrt()
+
+        def fit(iterations, checkpoints=()):
+            return evaluate.finetune_frozen(f, y, ft, yt, Training(iterations, 16, 0.01, "sgd", "constant"), 3,
+                                            checkpoints=checkpoints)
+    long = fit(12, checkpoints=(2, 5, 12, 40))
+    assert sorted(long.at) == [2, 5]  # the run's own length and counts past it are not checkpoints
+    for i in (2, 5):
+        short = fit(i)
+        assert (long.at[i].train, long.at[i].test) == (short.train, short.test)
+    assert (long.at[2].train, long.at[5].train) != (long.train, long.train)  # the checkpoints are not the end

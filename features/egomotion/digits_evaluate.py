@@ -10,8 +10,8 @@ all runs test on the whole test set.
 from __future__ import annotations
 
 import time
-from dataclasses import asdict, dataclass
-from typing import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 import torch
@@ -101,11 +101,15 @@ class Training:
 
 @dataclass
 class Errors:
+    """Test and training error rates; ``at`` holds them after fewer iterations of the same run (``checkpoints``)."""
+
     test: float
     train: float
+    at: dict[int, Errors] = field(default_factory=dict)
 
 
-def _train_classifier(model, batch_fn, n: int, training: Training, generator, device, precision):
+def _train_classifier(model, batch_fn, n: int, training: Training, generator, device, precision, after=None):
+    """Train ``model``; ``after(iterations_done)``, if given, is called after every step, in train mode."""
     params = [p for p in model.parameters() if p.requires_grad]
     optimizer = make_optimizer(params, training.lr, training.optimizer)
     schedule = SCHEDULES[training.schedule]
@@ -122,7 +126,27 @@ def _train_classifier(model, batch_fn, n: int, training: Training, generator, de
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
+        if after is not None:
+            after(it + 1)
     model.eval()
+
+
+def _checkpointed(model, checkpoints, iterations: int, errors) -> tuple[dict, Callable[[int], None] | None]:
+    """``(at, after)``: ``after`` fills ``at[i] = errors()`` (in eval mode, no gradient) at each checkpoint ``i``
+    below ``iterations``. The evaluation draws no random number, so under a schedule that ignores the run's
+    length ("constant") ``at[i]`` is what a run of ``i`` iterations gives."""
+    wanted = {int(c) for c in checkpoints if 0 < int(c) < iterations}
+    at: dict[int, Errors] = {}
+    if not wanted:
+        return at, None
+
+    def after(done: int) -> None:
+        if done in wanted:
+            model.eval()
+            at[done] = errors()
+            model.train()
+
+    return at, after
 
 
 def _error(predict, n_test: int, labels: torch.Tensor, batch_size: int = 1000) -> float:
@@ -135,27 +159,33 @@ def _error(predict, n_test: int, labels: torch.Tensor, batch_size: int = 1000) -
 
 def finetune_frozen(
     train_features: torch.Tensor, train_labels: np.ndarray, test_features: torch.Tensor, test_labels: np.ndarray,
-    training: Training, seed: int, device: str = "cpu",
+    training: Training, seed: int, device: str = "cpu", checkpoints: Sequence[int] = (),
 ) -> Errors:
-    """Train ``F500-D-Op`` on frozen BCNN features; return the test and training error rates."""
+    """Train ``F500-D-Op`` on frozen BCNN features; return the test and training error rates (and, in ``at``,
+    those after each of ``checkpoints`` iterations of the same run)."""
     y = torch.as_tensor(train_labels, dtype=torch.long)
     yt = torch.as_tensor(test_labels, dtype=torch.long)
     generator = torch.Generator().manual_seed(seed)
     with seeded(seed, device):
         top = build_network(FINETUNE_TOP, (train_features.shape[1],), heads={"label": N_CLASSES})
         model = Classifier(torch.nn.Identity(), top).to(device)
-        xs = train_features.to(device)
+        xs, xt = train_features.to(device), test_features.to(device)
+
+        def errors() -> Errors:
+            return Errors(_error(lambda i, j: model(xt[i:j]), len(yt), yt), _error(lambda i, j: model(xs[i:j]), len(y), y))
+
+        at, after = _checkpointed(model, checkpoints, training.iterations, errors)
         _train_classifier(model, lambda idx: (xs[idx.to(device)], y[idx].to(device)), len(y), training, generator,
-                          device, EXACT)
-        xt = test_features.to(device)
-        return Errors(_error(lambda i, j: model(xt[i:j]), len(yt), yt), _error(lambda i, j: model(xs[i:j]), len(y), y))
+                          device, EXACT, after)
+        return replace(errors(), at=at)
 
 
 def train_scratch(
     train_images: np.ndarray, train_labels: np.ndarray, test_images: np.ndarray, test_labels: np.ndarray,
-    training: Training, seed: int, device: str = "cpu", precision: FastPath = EXACT,
+    training: Training, seed: int, device: str = "cpu", precision: FastPath = EXACT, checkpoints: Sequence[int] = (),
 ) -> Errors:
-    """Train the whole BCNN-F500-D-Op from random weights; return the test and training error rates."""
+    """Train the whole BCNN-F500-D-Op from random weights; return the test and training error rates (and, in
+    ``at``, those after each of ``checkpoints`` iterations of the same run)."""
     x = normalize_digits(torch.from_numpy(np.ascontiguousarray(train_images))).to(device)
     y = torch.as_tensor(train_labels, dtype=torch.long)
     yt = torch.as_tensor(test_labels, dtype=torch.long)
@@ -163,16 +193,20 @@ def train_scratch(
     with seeded(seed, device):
         model = finetune_classifier(digit_bcnn(), (1, DIGIT_SIZE, DIGIT_SIZE), N_CLASSES).to(device)
         model = to_precision_layout(model, precision)
-        _train_classifier(model, lambda idx: (to_memory_format(x[idx.to(device)], precision), y[idx].to(device)),
-                          len(y), training, generator, device, precision)
 
         def predict(images: np.ndarray, i: int, j: int) -> torch.Tensor:
             xt = normalize_digits(torch.from_numpy(np.ascontiguousarray(images[i:j]))).to(device)
             with autocast(device, precision):
                 return model(to_memory_format(xt, precision)).float()
 
-        return Errors(_error(lambda i, j: predict(test_images, i, j), len(yt), yt),
-                      _error(lambda i, j: predict(train_images, i, j), len(y), y))
+        def errors() -> Errors:
+            return Errors(_error(lambda i, j: predict(test_images, i, j), len(yt), yt),
+                          _error(lambda i, j: predict(train_images, i, j), len(y), y))
+
+        at, after = _checkpointed(model, checkpoints, training.iterations, errors)
+        _train_classifier(model, lambda idx: (to_memory_format(x[idx.to(device)], precision), y[idx].to(device)),
+                          len(y), training, generator, device, precision, after)
+        return replace(errors(), at=at)
 
 
 def finetune_digits(

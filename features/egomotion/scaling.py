@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import csv
 from collections import defaultdict
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -110,3 +111,44 @@ def format_points(points: list[dict], labels=LABELS) -> str:
         seed = " / ".join(f"{SEED_DIGIT_ERRORS[method][n]:.1f}" for n in labels) if method in SEED_DIGIT_ERRORS else "-"
         lines.append(f"| {protocol} | {method} | {pairs:,} | " + " | ".join(text) + f" | {seed} |")
     return "\n".join(lines) + "\n"
+
+
+@dataclass
+class PowerLaw:
+    """``error = 10**intercept * pairs**(-exponent)``, fitted by least squares in log10-log10 to every run's error.
+
+    ``at(pairs)`` is the fitted mean error there with its 95% confidence interval (Student's t, ``n - 2`` degrees
+    of freedom); beyond the pairs the fit saw it is an extrapolation of the trend, not a measurement.
+    """
+
+    exponent: float
+    exponent_se: float
+    intercept: float
+    residual_sd: float
+    pairs: tuple[int, ...]
+    runs: int
+    _x_mean: float
+    _sxx: float
+
+    def at(self, pairs: float) -> tuple[float, float, float]:
+        from scipy.stats import t
+
+        x = np.log10(pairs)
+        y = self.intercept - self.exponent * x
+        se = self.residual_sd * np.sqrt(1 / self.runs + (x - self._x_mean) ** 2 / self._sxx)
+        half = t.ppf(0.975, self.runs - 2) * se
+        return float(10**y), float(10 ** (y - half)), float(10 ** (y + half))
+
+
+def fit_power_law(pairs, errors) -> PowerLaw:
+    """The :class:`PowerLaw` through runs at ``pairs`` (one entry per run) with test errors ``errors`` (> 0);
+    needs at least two distinct pair counts and three runs."""
+    x, y = np.log10(np.asarray(pairs, dtype=float)), np.log10(np.asarray(errors, dtype=float))
+    if len(np.unique(x)) < 2 or len(x) < 3:
+        raise ValueError("a power law needs runs at two or more pair counts, three runs or more")
+    x_mean, sxx = x.mean(), float(((x - x.mean()) ** 2).sum())
+    slope = float(((x - x_mean) * (y - y.mean())).sum() / sxx)
+    intercept = float(y.mean() - slope * x_mean)
+    residual_sd = float(np.sqrt(((y - intercept - slope * x) ** 2).sum() / (len(x) - 2)))
+    return PowerLaw(-slope, residual_sd / np.sqrt(sxx), intercept, residual_sd,
+                    tuple(sorted({int(p) for p in pairs})), len(x), float(x_mean), sxx)
