@@ -59,8 +59,16 @@ def _stage_fast_paths(device: str = "cpu") -> dict[str, dict]:
         "gabor (p2v extract --model gabor --fast)": gabor_fast_path(device, fast=True).to_dict(),
         "tuning (recomputes a --fast store)": fast.to_dict(),
         "ridge (p2v fit)": {"dtype": "float32", "channels_last": False,
-                            "reason": "float32 matmuls and float64 eigendecompositions on every device"},
+                            "reason": "float32 matmuls and float64 eigendecompositions on every device",
+                            "cv_path": _cv_path_rule()},
     }
+
+
+def _cv_path_rule() -> str:
+    from encoding.ridge.bases import IDENTITY_MIN_ROWS, IDENTITY_VOXELS_PER_ROW
+
+    return (f"auto: identity (one eigendecomposition per space) for n >= {IDENTITY_MIN_ROWS} training rows and "
+            f"at most {IDENTITY_VOXELS_PER_ROW} voxels per row, else one per fold")
 
 
 def _blas() -> list[str]:

@@ -31,6 +31,7 @@ class SpaceFit:
     n_features: int
     solver: str
     seconds: float
+    cv_path: str = "folds"  # how CV found each fold's fit (RidgeCV.cv_path_: "folds" or "identity")
 
 
 @dataclass
@@ -81,6 +82,7 @@ def _fit_space(
         n_features=int(X_train.shape[1]),
         solver=str(getattr(ridge, "solver_", "")),
         seconds=time.perf_counter() - start,
+        cv_path=str(getattr(ridge, "cv_path_", "folds")),
     )
 
 

@@ -49,22 +49,26 @@ Protocol
   ``K = U diag(s) U^T``, the predictions are ``T diag(1 / (s + alpha)) U^T Y``.
   These are combinations of K <= A components, to working precision (see
   :class:`AlphaComponents`), so one matrix product per voxel batch gives the
-  scores of every alpha, without forming the A predictions.
+  scores of every alpha, without forming the A predictions. In the dual form,
+  ``cv_path="identity"`` skips the folds' eigendecompositions: each fold's
+  fit follows exactly from the refit's (An, Liu & Venkatesh 2007;
+  :mod:`.cv_identity`).
 * **Precision.** float64 when ``X`` is float64, float32 otherwise, for kernels,
   CV predictions, refit and predictions alike; eigendecompositions are float64.
 
 The package, one concept per module: :mod:`.kernels` (z-scoring, Gram and
 cross kernels), :mod:`.bases` (spectral bases of the folds, primal or dual),
-:mod:`.scores` (CV scores of every alpha, the alpha choice, the refit) and
+:mod:`.scores` (CV scores of every alpha, the alpha choice, the refit), :mod:`.cv_identity`
+(the same CV scores from the refit's eigendecomposition alone) and
 :mod:`.estimator` (:class:`RidgeCV`, which composes them), :mod:`.banded`
 (:class:`BandedRidgeCV`, one model over several spaces with a penalty per space).
 """
 from __future__ import annotations
 
 from .banded import BandedRidgeCV, dirichlet_candidates
-from .bases import SOLVERS, kfold_splits
+from .bases import CV_PATHS, SOLVERS, kfold_splits
 from .estimator import NotFittedError, RidgeCV
 from .scores import SCORINGS, default_alphas
 
-__all__ = ["BandedRidgeCV", "NotFittedError", "RidgeCV", "SCORINGS", "SOLVERS", "default_alphas", "dirichlet_candidates",
-           "kfold_splits"]
+__all__ = ["CV_PATHS", "SCORINGS", "SOLVERS", "BandedRidgeCV", "NotFittedError", "RidgeCV", "default_alphas",
+           "dirichlet_candidates", "kfold_splits"]

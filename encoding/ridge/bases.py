@@ -10,6 +10,9 @@ import torch
 from .kernels import zscore_features, zscore_kernel
 
 SOLVERS = ("auto", "primal", "dual")
+#: How cross-validation gets each fold's fit: an eigendecomposition per fold, or (dual form) the refit's alone
+#: through the identity of :mod:`encoding.ridge.cv_identity`.
+CV_PATHS = ("auto", "folds", "identity")
 
 
 @dataclass
@@ -45,7 +48,7 @@ def centre(M: torch.Tensor, dim: int) -> torch.Tensor:
     return M - M.mean(dim, keepdim=True)
 
 
-def _map_side_by_side(fn, items: list, device) -> list:
+def map_side_by_side(fn, items: list, device) -> list:
     """``[fn(item) for item in items]``; on CPU, side by side in a pool of torch's thread count.
 
     LAPACK's threaded eigh synchronises its threads thousands of times: on a
@@ -99,7 +102,7 @@ def dual_bases(K: torch.Tensor, splits, dtype=None) -> list[SpectralBasis]:
         expand = U if test is None else _centred_block(K64, _rows(test, 0, K.device), rows) @ U
         return SpectralBasis(s.to(dtype), U.T.to(dtype), expand.to(dtype), train, test)
 
-    return _map_side_by_side(basis, list(splits), K.device)
+    return map_side_by_side(basis, list(splits), K.device)
 
 
 def primal_bases(Xz: torch.Tensor, splits, dtype=None) -> list[SpectralBasis]:
@@ -120,7 +123,7 @@ def primal_bases(Xz: torch.Tensor, splits, dtype=None) -> list[SpectralBasis]:
         expand = W if test is None else centre(X64[_rows(test, 0, Xz.device)], 0) @ W
         return SpectralBasis(s.to(dtype), (X_tr @ W).T.to(dtype), expand.to(dtype), train, test)
 
-    return _map_side_by_side(basis, list(splits), Xz.device)
+    return map_side_by_side(basis, list(splits), Xz.device)
 
 
 def resolve_solver(solver: str, n: int, p: int) -> str:
@@ -128,6 +131,59 @@ def resolve_solver(solver: str, n: int, p: int) -> str:
     if solver not in SOLVERS:
         raise ValueError(f"solver must be one of {SOLVERS}, got {solver!r}")
     return solver if solver != "auto" else ("primal" if p < n else "dual")
+
+
+def identity_split_problem(splits, n: int) -> str | None:
+    """Why the identity path (:mod:`.cv_identity`) cannot score these splits, or None when it can.
+
+    It needs distinct training rows (a repeated row weighs twice in the fold's
+    fit, not in the fit on all rows) and test rows outside them; rows in neither are allowed.
+    """
+    for i, (train, test) in enumerate(splits):
+        train = np.asarray(train)
+        if len(np.unique(train)) != len(train):
+            return f"cv_path='identity' needs distinct training rows; split {i} repeats some"
+        if np.isin(test, train).any():
+            return f"cv_path='identity' needs test rows outside the training rows; split {i} tests on some of them"
+    return None
+
+
+#: ``cv_path="auto"`` takes the identity path from this many training rows, while the voxels are at most
+#: ``IDENTITY_VOXELS_PER_ROW`` per row. Measured with bench/bench_cv_identity.py (AMD EPYC, 2 vCPUs shared with
+#: other jobs; p = 2 n, 5 folds, 20 alphas, float32), folds/identity time: n = 3000: 1.48 at V = 500, 0.64 at
+#: V = 2000 (at a load of 7-10; 1.13 in single-thread CPU time of its parts); n = 1260: 1.17 at V = 300, 0.83 at V = 2000. The saved fold
+#: eigendecompositions grow as n^3, the extra work per voxel as n^2 (A + 2 products of n^2 against ~0.8 K),
+#: so the cross-over is near V ~ 0.9 n in CPU work; below 3000 rows the gain is small and the fits of the
+#: suite (n <= 1,300) stay exactly as they were.
+IDENTITY_MIN_ROWS = 3000
+IDENTITY_VOXELS_PER_ROW = 0.5
+
+
+def resolve_cv_path(cv_path: str, solver: str, n: int, n_targets: int, split_problem: str | None = None) -> str:
+    """``"folds"`` or ``"identity"`` for a fit of ``n`` rows and ``n_targets`` voxels with a resolved ``solver``.
+
+    ``"identity"`` (one eigendecomposition, :mod:`.cv_identity`) needs the dual
+    solver and splits it can score (``split_problem``, from
+    :func:`identity_split_problem`): asked for otherwise, it raises.
+    ``"auto"`` takes it where the measurement of bench/bench_cv_identity.py
+    found it faster, ``n >= IDENTITY_MIN_ROWS`` and ``n_targets <=
+    IDENTITY_VOXELS_PER_ROW * n`` (the fold eigendecompositions it saves grow
+    as ``n^3``, its extra work per voxel as ``n^2``), else the per-fold path
+    (below it the fit is exactly what it was before the identity path existed).
+    """
+    if cv_path not in CV_PATHS:
+        raise ValueError(f"cv_path must be one of {CV_PATHS}, got {cv_path!r}")
+    if cv_path == "identity":
+        if solver != "dual":
+            raise ValueError(f"cv_path='identity' needs the dual solver (the kernel's eigendecomposition), "
+                             f"got solver {solver!r}")
+        if split_problem:
+            raise ValueError(split_problem)
+        return cv_path
+    if cv_path == "auto":
+        fast = n >= IDENTITY_MIN_ROWS and n_targets <= IDENTITY_VOXELS_PER_ROW * n
+        return "identity" if solver == "dual" and not split_problem and fast else "folds"
+    return cv_path
 
 
 @dataclass
@@ -140,13 +196,17 @@ class FittedBases:
     mean, scale : ndarray of shape (p,)
         Training statistics of the z-scoring (float64).
     folds : list of SpectralBasis
-        One per CV split.
+        One per CV split (empty on the identity path).
     full : SpectralBasis
         The refit on all training rows.
     offset : Tensor of shape (n,) or (p,)
         Training mean of the kernel's rows (dual) or of ``Xz`` (primal): the
         refit centres exactly; what ``Xz``'s rounded centring leaves over goes
         into the intercept.
+    cv_path : {"folds", "identity"}
+    full64 : SpectralBasis or None
+        The identity path only: ``full`` in float64 (``full`` is its cast), for
+        :func:`encoding.ridge.cv_identity.identity_cv_scores`.
     """
 
     solver: str
@@ -155,15 +215,28 @@ class FittedBases:
     folds: list[SpectralBasis]
     full: SpectralBasis
     offset: torch.Tensor
+    cv_path: str = "folds"
+    full64: SpectralBasis | None = None
 
 
 def fitted_bases(X, splits, solver: str = "auto", chunk_size=None, *, device="cpu", dtype=torch.float32,
-                 progress=None) -> FittedBases:
-    """Z-score ``X`` (n, p), then the spectral bases of every split and of the refit (see :func:`resolve_solver`)."""
+                 progress=None, cv_path: str = "folds", n_targets: int = 1) -> FittedBases:
+    """Z-score ``X`` (n, p), then the spectral bases of every split and of the refit (see :func:`resolve_solver`).
+
+    ``cv_path="identity"`` (dual form only) computes the refit's eigendecomposition
+    alone, no fold's (``full64`` keeps it in float64); ``"auto"`` resolves as
+    :func:`resolve_cv_path` for ``n_targets`` voxels.
+    """
     solver = resolve_solver(solver, *X.shape)
+    cv_path = resolve_cv_path(cv_path, solver, X.shape[0], n_targets,
+                              identity_split_problem(splits, X.shape[0]) if cv_path != "folds" else None)
     common = dict(device=device, dtype=dtype)
     if solver == "dual":
         zk = zscore_kernel(X, chunk_size, progress=progress, **common)
+        if cv_path == "identity":
+            full64 = dual_bases(zk.kernel, [(None, None)], torch.float64)[0]
+            full = SpectralBasis(*(t.to(dtype) for t in (full64.eigenvalues, full64.project, full64.expand)))
+            return FittedBases(solver, zk.mean, zk.scale, [], full, zk.kernel.mean(0), cv_path, full64)
         *folds, full = dual_bases(zk.kernel, list(splits) + [(None, None)])
         return FittedBases(solver, zk.mean, zk.scale, folds, full, zk.kernel.mean(0))
     zf = zscore_features(X, chunk_size, **common)

@@ -10,7 +10,8 @@ from sklearn.utils import check_array
 from sklearn.utils.validation import validate_data
 
 from encoding.stats import pearson_r
-from .bases import fitted_bases, kfold_splits, resolve_solver
+from .bases import fitted_bases, identity_split_problem, kfold_splits, resolve_cv_path, resolve_solver
+from .cv_identity import identity_cv_scores
 from .kernels import column_chunks, to_torch, zscored_columns, compute_dtype, cross_kernel, zscore_features
 from .scores import voxel_batches, check_scoring, cv_scores, default_alphas, refit, select_alphas, tie_tolerance
 
@@ -146,6 +147,14 @@ class RidgeCV(MultiOutputMixin, RegressorMixin, BaseEstimator):
         Torch device for all computations.
     solver : {"auto", "primal", "dual"}, default "auto"
         "auto" takes "primal" when ``p < n``, else "dual".
+    cv_path : {"auto", "folds", "identity"}, default "auto"
+        How the folds' fits are found: one eigendecomposition per fold
+        ("folds"), or, dual solver only, the refit's eigendecomposition alone
+        and the exact identity of An, Liu & Venkatesh (2007) between each
+        fold's fit and the fit on all rows ("identity", see
+        :mod:`encoding.ridge.cv_identity`; same scores to rounding). "auto"
+        takes "identity" for many rows and not too many voxels per row
+        (:func:`encoding.ridge.bases.resolve_cv_path`), else "folds".
     chunk_size : int or None, default 8192
         Feature columns read and z-scored at a time (None: all at once).
     voxel_batch : int or None
@@ -164,7 +173,8 @@ class RidgeCV(MultiOutputMixin, RegressorMixin, BaseEstimator):
     cv_scores_all_ : ndarray of shape (A, V)
         The same for every alpha of the grid.
     cv_components_ : list of int
-        Per fold, how many components served all alphas (see :class:`AlphaComponents`).
+        Per fold, how many components served all alphas (see :class:`AlphaComponents`); on the
+        identity path, one operator per alpha (A).
     alphas_ : ndarray of shape (A,)
     n_features_in_ : int
     feature_names_in_ : ndarray of str
@@ -173,6 +183,8 @@ class RidgeCV(MultiOutputMixin, RegressorMixin, BaseEstimator):
         Training feature statistics (z-scoring).
     intercept_ : ndarray of shape (V,)
     solver_ : {"primal", "dual"}
+    cv_path_ : {"folds", "identity"}
+        The cross-validation path the fit took (``cv_path`` resolved).
     coef_ : ndarray of shape (p, V)
         Primal form only: weights of the z-scored features.
     dual_coef_ : ndarray of shape (n, V)
@@ -180,7 +192,8 @@ class RidgeCV(MultiOutputMixin, RegressorMixin, BaseEstimator):
     """
 
     def __init__(self, alphas=None, cv=5, alpha_per_voxel=False, device="cpu", *, solver="auto",
-                 chunk_size=8192, voxel_batch=None, progress=None, scoring="r"):
+                 chunk_size=8192, voxel_batch=None, progress=None, scoring="r", cv_path="auto"):
+        self.cv_path = cv_path
         self.scoring = scoring
         self.alphas = alphas
         self.cv = cv
@@ -208,9 +221,18 @@ class RidgeCV(MultiOutputMixin, RegressorMixin, BaseEstimator):
         device, dtype = torch.device(self.device), compute_dtype(X.dtype)
         common = dict(device=device, dtype=dtype, progress=self.progress)
 
+        cv_path = resolve_cv_path(self.cv_path, solver, n, Y.shape[1],
+                                  identity_split_problem(splits, n) if self.cv_path != "folds" else None)
+
         y_mean = column_means(Y)
-        fb = fitted_bases(X, splits, solver, self.chunk_size, **common)
-        cv = cv_scores(fb.folds, Y, alphas, y_mean=y_mean, voxel_batch=self.voxel_batch, scoring=scoring, **common)
+        fb = fitted_bases(X, splits, solver, self.chunk_size, cv_path=cv_path, **common)
+        if cv_path == "identity":
+            cv = identity_cv_scores(fb.full64, splits, Y, alphas, y_mean=y_mean, voxel_batch=self.voxel_batch,
+                                    scoring=scoring, **common)
+            fb.full64 = None  # the float64 eigenvectors end with the CV
+        else:
+            cv = cv_scores(fb.folds, Y, alphas, y_mean=y_mean, voxel_batch=self.voxel_batch, scoring=scoring,
+                           **common)
         fb.folds.clear()  # the fold bases end with the CV: not held through the refit
         mean_scores = cv.scores.mean(0)
         choice = select_alphas(mean_scores, alphas, self.alpha_per_voxel, tie_tolerance(dtype))
@@ -227,7 +249,7 @@ class RidgeCV(MultiOutputMixin, RegressorMixin, BaseEstimator):
         self.mean_, self.scale_ = fb.mean, fb.scale
         self.z_bound_ = float(np.sqrt(n))  # new data's z-scores are clipped here (module docstring)
         self.intercept_ = intercept(y_mean, fb.offset, weights)
-        self.solver_, self.dtype_ = solver, dtype
+        self.solver_, self.dtype_, self.cv_path_ = solver, dtype, cv_path
         if solver == "dual":
             self.dual_coef_, self.X_fit_ = weights, X
         else:

@@ -150,6 +150,16 @@ def _rows_times(M: torch.Tensor, runs, B: torch.Tensor) -> torch.Tensor:
     return out
 
 
+def score_from_sums(cross: np.ndarray, pp: np.ndarray, yy: np.ndarray, scoring: str) -> np.ndarray:
+    """Pearson r or R^2 (V, A) from the held-out sums ``p.y``, ``p.p`` (V, A) and ``y.y`` (V,) of centred
+    predictions ``p`` and responses ``y`` (:func:`cv_scores`); 0 where a denominator is 0."""
+    if scoring == "r2":
+        yy = np.broadcast_to(yy[:, None], pp.shape)
+        return np.divide(2 * cross - pp, yy, out=np.zeros_like(pp), where=yy > 0)
+    denom = np.sqrt(pp * yy[:, None])
+    return np.divide(cross, denom, out=np.zeros_like(denom), where=denom > 0)
+
+
 @dataclass
 class CVScores:
     """Held-out score (Pearson r or R^2) of every fold, alpha and voxel.
@@ -158,7 +168,8 @@ class CVScores:
     ----------
     scores : ndarray of shape (n_folds, A, V), float64
     components : list of int
-        Per fold, the number K of :class:`AlphaComponents` computed.
+        Per fold, the number K of :class:`AlphaComponents` computed (the identity path,
+        :func:`encoding.ridge.cv_identity.identity_cv_scores`: one operator per alpha, A).
     cross, pp : ndarray of shape (n_folds, A, V), float64, or None
         With ``sums=True``: each fold's held-out sums ``p.y`` and ``p.p``
         (fold-centred, predictions at their own scale); ``cross / pp`` is the
@@ -235,13 +246,7 @@ def cv_scores(bases: Sequence[SpectralBasis], Y, alphas, *, y_mean=None, voxel_b
             pp, cross, yy = (t.cpu().numpy().astype(np.float64) for t in (pp, cross, yy))
             # the predictions' scale back: pred_a = scale_a (coef_a . components)
             pp, cross = pp.clip(0) * comp.scale**2, cross * comp.scale
-            if scoring == "r2":
-                yy = np.broadcast_to(yy[:, None], pp.shape)
-                score = np.divide(2 * cross - pp, yy, out=np.zeros_like(pp), where=yy > 0)
-            else:
-                denom = np.sqrt(pp * yy[:, None])
-                score = np.divide(cross, denom, out=np.zeros_like(denom), where=denom > 0)
-            scores[f, :, batch] = score.T
+            scores[f, :, batch] = score_from_sums(cross, pp, yy, scoring).T
             if sums:
                 cross_sums[f, :, batch], pp_sums[f, :, batch] = cross.T, pp.T
         bar.update(Y_t.shape[0])

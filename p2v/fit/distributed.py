@@ -440,4 +440,5 @@ def _space_fit(space: str, fits: list[BatchFit], info: SpaceInfo, grid: np.ndarr
         n_features=info.n_features,
         solver=info.solver,
         seconds=info.seconds + sum(f.seconds for f in parts),
+        cv_path="folds",  # a distributed fit scores its voxel batches on the folds' bases
     )

@@ -244,6 +244,7 @@ def fit_metadata(inputs: FitInputs, filt: Stationarity, fits: SpaceFits, *, alph
         "voxel_batch": fits.voxel_batch,
         "alpha_grid": None if alphas is None else [float(a) for a in alphas],
         "solver": {s: f.solver for s, f in model.per_space.items()},
+        "cv_path": {s: f.cv_path for s, f in model.per_space.items()},
         "cv": cv,
         "thresholds": {"p_snr": p_snr_threshold, "p": p_threshold},
         "p_snr_from": p_snr_from,
