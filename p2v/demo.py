@@ -17,6 +17,9 @@ from pathlib import Path
 from encoding.report.seed_comparison import seed_comparison
 
 
+DEMO_PRESETS = ("paper", "small", "tiny")  # nsd is simulate-only (see run_demo)
+
+
 def run_demo(out: str | Path = "demo_out", preset: str = "small", seed: int = 0, weights: str = "random",
              device: str = "cpu", force: bool = False, tuning_images: int = 2000,
              space: str = "sheet") -> dict[str, Path]:
@@ -32,6 +35,10 @@ def run_demo(out: str | Path = "demo_out", preset: str = "small", seed: int = 0,
     from p2v.simulate import simulate_preset
     from p2v.tuning import run_tuning
 
+    if preset not in DEMO_PRESETS:  # before anything is written
+        raise InputError(f"p2v demo runs the presets {', '.join(DEMO_PRESETS)}, not {preset!r}: the demo's extraction "
+                         "and fits are not yet bounded in memory at nsd's 10,000 images (~20 GB of AlexNet features); "
+                         "simulate it with p2v simulate --preset nsd")
     out = Path(out)
     if out.exists():
         if not force:

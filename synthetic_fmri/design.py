@@ -1,12 +1,12 @@
-"""The synthetic experiment's design (:class:`Design`) and the presets ``paper``, ``small`` and ``tiny``.
+"""The synthetic experiment's design (:class:`Design`) and the presets ``paper``, ``small``, ``tiny`` and ``nsd``.
 
 The fMRI-like cortex of ``paper`` and ``small`` (:data:`FMRI_LIKE`) is described in
 :mod:`synthetic_fmri.generator`'s docstring; it was calibrated at seed 0 (``bench/demo_seeds.py`` reports others).
 """
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Mapping
 
 from synthetic_fmri.layout import ROIS
 
@@ -63,6 +63,10 @@ PRESETS: dict[str, Design] = {
     # The seed's design: 1260 training images shown twice, 126 test images 12 times.
     "paper": Design(voxels_per_roi=1000, **FMRI_LIKE),
     "small": Design(voxels_per_roi=150, **FMRI_LIKE),
+    # The Natural Scenes Dataset's shape for one subject (Allen et al. 2022, Nat. Neurosci.): ~9,000 images of its
+    # own and 1,000 shared, each shown up to 3 times; ~15,700 voxels (1745 per ROI: 15,705). `small`'s fMRI-like
+    # cortex, images at `paper`'s size. Its AlexNet activations (20 GB) are streamed, never held (p2v.simulate).
+    "nsd": Design(n_train=9000, n_test=1000, repeats_train=3, repeats_test=3, voxels_per_roi=1745, **FMRI_LIKE),
     # The tests' study: Table 9.1's shape, but SNR high and every voxel's signal explainable, so that 24 voxels per
     # ROI and 40 test images still recover layers plainly. Equal models in V1-V3 come from Gabor-driven voxels
     # (a network-driven voxel there keeps its layer pure: Gabor energy mixed into it is better fitted by conv3-4

@@ -1,7 +1,7 @@
 """Synthetic fMRI with known ground truth, built from any feature spaces.
 
-Over 450 lines: one generative model whose steps (sources, signals, mixtures, presentations, truth) draw from one
-random stream in a fixed order, so they stay together in that order.
+One generative model whose steps (sources, signals, mixtures, presentations, truth) draw from one random stream
+in a fixed order; the arithmetic on features too large to hold is :mod:`synthetic_fmri.streaming`'s.
 
 Each voxel has a true *source*: one feature space (a network layer, Gabor energy,
 or category indicators) whose z-scored features, weighted, give its noise-free
@@ -59,22 +59,32 @@ has the magnitudes and shape of the seed's Table 9.1; ``bench/demo_seeds.py`` re
 """
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Mapping
 
 import numpy as np
 
 from encoding.study import Categories, Study
 from synthetic_fmri.design import FMRI_LIKE, PRESETS, Design  # noqa: F401  (the presets, re-exported)
 from synthetic_fmri.layout import Layout, cortex_layout
+from synthetic_fmri.streaming import (
+    StreamedFeatures,
+    draw_weights,
+    feature_moments,
+    fill_streamed,
+    presentations,
+    presentations_streamed,
+    project,
+)
 
 
 @dataclass
 class SourceSpace:
     """A feature space that can drive voxels.
 
-    ``features`` is (N_train + N_test, p), training images first (an array or a
-    memory map); ``shape`` the per-image activation shape: (C, H, W) for a conv
+    ``features`` is (N_train + N_test, p), training images first (an array, a
+    memory map, or a :class:`~synthetic_fmri.streaming.StreamedFeatures`: computed a block of images at a
+    time); ``shape`` the per-image activation shape: (C, H, W) for a conv
     map (weights become spatially local), (p,) otherwise.
     """
 
@@ -146,49 +156,17 @@ def _preferred(roi: str, names: list[str]) -> str | None:
     return None
 
 
-def _feature_moments(features: np.ndarray, chunk: int = 128) -> tuple[np.ndarray, np.ndarray]:
-    """Mean and sd of every feature over images, streaming over rows."""
-    n, p = features.shape
-    total = np.zeros(p)
-    total_sq = np.zeros(p)
-    for start in range(0, n, chunk):
-        block = np.asarray(features[start : start + chunk], dtype=np.float64)
-        total += block.sum(0)
-        total_sq += (block**2).sum(0)
-    mean = total / n
-    sd = np.sqrt(np.maximum(total_sq / n - mean**2, 0.0))
-    sd[sd < 1e-8 * max(sd.max(), 1e-30)] = np.inf  # constant features contribute nothing
-    return mean, sd
-
-
 def _source_signals(source: SourceSpace, n_voxels: int, rng: np.random.Generator, chunk: int = 64) -> np.ndarray:
-    """Noise-free responses (N, n_voxels) of voxels driven by ``source``, unit variance.
-
-    Conv maps: weight ``a[c] * g[h, w]`` with random channel weights ``a`` and a
-    Gaussian receptive field ``g`` at a random centre, its width growing with the
-    map's coarseness. Dense spaces: Gaussian weights on a random fifth of features.
-    """
+    """Noise-free responses (N, n_voxels) of voxels driven by ``source``, unit variance, weighted as
+    :func:`synthetic_fmri.streaming.draw_weights` draws (spatially local on a conv map, sparse on a dense space)."""
     features = source.features
     n, p = features.shape
-    mean, sd = _feature_moments(features)
-    if source.is_map:
-        c, h, w = source.shape
-        channel_w = rng.normal(size=(c, n_voxels))
-        cy, cx = rng.uniform(0, h, n_voxels), rng.uniform(0, w, n_voxels)
-        width = rng.uniform(0.08, 0.2, n_voxels) * max(h, w)
-        yy, xx = np.mgrid[0:h, 0:w]
-        rf = np.exp(-((yy[..., None] - cy) ** 2 + (xx[..., None] - cx) ** 2) / (2 * width**2)).reshape(h * w, n_voxels)
-        rf /= rf.sum(0, keepdims=True)
-    else:
-        dense_w = rng.normal(size=(p, n_voxels)) * (rng.random((p, n_voxels)) < 0.2)
+    mean, sd = feature_moments(features)
+    weights = draw_weights(source.shape, p, n_voxels, source.is_map, rng)
     signals = np.empty((n, n_voxels))
     for start in range(0, n, chunk):
-        z = (np.asarray(features[start : start + chunk], dtype=np.float64) - mean) / sd
-        if source.is_map:
-            z = z.reshape(len(z), c, h * w)
-            signals[start : start + len(z)] = np.einsum("bcs,sv,cv->bv", z, rf, channel_w, optimize=True)
-        else:
-            signals[start : start + len(z)] = z @ dense_w
+        rows = features[start : start + chunk]
+        signals[start : start + len(rows)] = project(rows, mean, sd, weights)
     return _standardise(signals)
 
 
@@ -245,19 +223,6 @@ def _mix_baselines(signal, space, layout, layers, design, spaces, categories, na
         if share > 0.5:
             dominant[members] = base_name
         share_of[members] = max(share, 1 - share)
-
-
-def presentations(signal: np.ndarray, kind: np.ndarray, snr: np.ndarray, repeats: int,
-                  rng: np.random.Generator) -> np.ndarray:
-    """float32 (repeats, N, V): ``snr * signal + e`` per presentation, non-stationary voxels' tuning reshuffled
-    over images at every presentation."""
-    out = rng.standard_normal((repeats, signal.shape[0], signal.shape[1]))
-    nonstat = kind == "nonstationary"
-    for r in range(repeats):
-        tuned = signal.copy()
-        tuned[:, nonstat] = signal[rng.permutation(signal.shape[0])][:, nonstat]
-        out[r] += tuned * snr
-    return out.astype(np.float32)
 
 
 _REPLICATE_STREAM = 1  # np.random.default_rng([seed, 1]) draws the independent test replicate
@@ -341,13 +306,16 @@ def simulate_replicated(
     if design.baseline_mix:
         _mix_baselines(signal, space, layout, layers, design, spaces, categories, names, rng, dominant, share_of)
     _add_unexplained(signal, share_of, layout, kind, design, rng)
-    responses_train = presentations(signal[:n_train], kind, snr, design.repeats_train, rng)
-    responses_test = presentations(signal[n_train:], kind, snr, design.repeats_test, rng)
+    # a streamed study (too large to hold twice) writes its presentations block by block: the same numbers
+    draw = presentations_streamed if any(isinstance(s.features, StreamedFeatures) for s in spaces.values()) \
+        else presentations
+    responses_train = draw(signal[:n_train], kind, snr, design.repeats_train, rng)
+    responses_test = draw(signal[n_train:], kind, snr, design.repeats_test, rng)
     replicate = None
     if test_replicate:
         # its own stream, drawn after everything else: the study is the same with or without it
-        replicate = presentations(signal[n_train:], kind, snr, design.repeats_test,
-                                  np.random.default_rng([seed, _REPLICATE_STREAM]))
+        replicate = draw(signal[n_train:], kind, snr, design.repeats_test,
+                         np.random.default_rng([seed, _REPLICATE_STREAM]))
     truth = {"voxel": np.arange(layout.n_voxels), "kind": kind, "space": space, "snr": snr,
              "stationary": kind != "nonstationary", "dominant": dominant, "dominant_share": share_of}
     if mixture is not None:
@@ -387,9 +355,12 @@ def _checked_spaces(spaces, layers: list[str] | None, n_images: int) -> tuple[di
 def _voxel_signals(spaces: Mapping[str, SourceSpace], categories: Categories | None, layout: Layout,
                   space: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """(N, V) image-locked signals, unit variance: each voxel's from its source space (``space``), a
-    category voxel's from its ROI's preferred category; noise voxels 0."""
+    category voxel's from its ROI's preferred category; noise voxels 0. Streamed spaces
+    (:class:`~synthetic_fmri.streaming.StreamedFeatures`) are projected together, block by block, after every
+    weight is drawn: the same numbers, the features of one block of images held at a time."""
     names = list(categories.names) if categories is not None else None
     signal = np.zeros((len(next(iter(spaces.values())).features), layout.n_voxels))
+    streamed = []  # (features, members, weights) of the streamed spaces, projected after the loop
     for space_name in list(spaces) + (["categories"] if categories is not None else []):
         members = np.flatnonzero(space == space_name)
         if len(members) == 0:
@@ -400,8 +371,15 @@ def _voxel_signals(spaces: Mapping[str, SourceSpace], categories: Categories | N
                 sub = members[layout.roi[members] == roi]
                 preferred = names.index(_preferred(roi, names))
                 signal[:, sub] = _category_signals(labels, preferred, len(sub), rng)
+        elif isinstance(spaces[space_name].features, StreamedFeatures):  # its weights now, in the rng's order
+            source = spaces[space_name]
+            streamed.append((source.features, members,
+                             draw_weights(source.shape, source.features.shape[1], len(members), source.is_map, rng)))
         else:
             signal[:, members] = _source_signals(spaces[space_name], len(members), rng)
+    fill_streamed(signal, streamed)  # every streamed space in two passes over the images
+    for _, members, _ in streamed:
+        signal[:, members] = _standardise(np.take(signal, members, axis=1))  # C order, as _source_signals has it
     return signal
 
 

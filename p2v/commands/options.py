@@ -29,7 +29,7 @@ def _add_space(parser: argparse.ArgumentParser) -> None:
 def add_preset(parser: argparse.ArgumentParser, weights_help: str | None = None) -> None:
     """``--preset``, ``--seed``, ``--weights``, ``--device`` and ``--space``: a synthetic study's preset, as
     ``p2v simulate`` and ``p2v demo`` take it."""
-    parser.add_argument("--preset", default="small", choices=["paper", "small", "tiny"])
+    parser.add_argument("--preset", default="small", choices=["paper", "small", "tiny", "nsd"])
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--weights", default="random", help=weights_help)
     parser.add_argument("--device", default="cpu")
