@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import datetime
 import hashlib
-import resource
 from pathlib import Path
 from typing import Callable, Iterator, Sequence
 
@@ -21,7 +20,7 @@ import numpy as np
 import torch
 
 from encoding.base.errors import InputError
-from encoding.base.hardware import gabor_fast_path
+from encoding.base.hardware import gabor_fast_path, peak_rss_mib
 from encoding.base.sys_info import versions
 from features.convnet import FAST_PATH_MIN_R, LayeredConvNet, fast_path_agreement, load_convnet
 from features.store import DTYPES, MANIFEST, FeatureStore, StoreWriter, check_existing, fingerprint
@@ -211,7 +210,7 @@ def _check_images(parts: Sequence[np.ndarray]) -> None:
 
 
 def _peak_memory(device: str) -> str:
-    peak = f"peak memory {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20:.2f} GB (max RSS)"
+    peak = f"peak memory {peak_rss_mib() / 1024:.2f} GB (max RSS)"
     if str(device).startswith("cuda") and torch.cuda.is_available():
         peak += f", GPU {torch.cuda.max_memory_allocated() / 2**30:.2f} GB"
     return peak

@@ -13,8 +13,6 @@ time and peak resident memory and records them in ``study.json`` (``seconds``, `
 from __future__ import annotations
 
 import json
-import resource
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -23,6 +21,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from encoding.base.errors import InputError
+from encoding.base.hardware import peak_rss_mib
 from encoding.study import Categories, save_study
 from features.stimuli import study_stimuli
 from synthetic_fmri.generator import (
@@ -106,12 +105,6 @@ def streamed_network_sources(images: np.ndarray, weights: str = "random", seed: 
     return {layer: SourceSpace(stream.space(layer), shape) for layer, shape in shapes.items()}, dict(net.weights_info)
 
 
-def peak_rss_mib() -> float:
-    """This process's peak resident memory so far, MiB (``ru_maxrss``: KiB on Linux, bytes on macOS)."""
-    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    return round(peak / (1024 * 1024 if sys.platform == "darwin" else 1024), 1)
-
-
 SPACES = ("sheet", "fsaverage5")
 
 
@@ -150,7 +143,7 @@ def simulate_design(design: Design, seed: int = 0, out: str | Path = "study", we
 
         def record_resources(directory: Path) -> None:
             """After the arrays are written: the step's time and peak memory, appended to study.json."""
-            resources.update(seconds=round(time.perf_counter() - start, 1), peak_rss_mib=peak_rss_mib(),
+            resources.update(seconds=round(time.perf_counter() - start, 1), peak_rss_mib=round(peak_rss_mib(), 1),
                              streamed=streamed)
             meta = json.loads((directory / "study.json").read_text())
             (directory / "study.json").write_text(json.dumps({**meta, **resources}, indent=2) + "\n")

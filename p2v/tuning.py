@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import resource
 import shutil
 import time
 from dataclasses import dataclass, field
@@ -37,6 +36,7 @@ import torch
 
 from encoding.base.atomic import atomic_directory, atomic_file
 from encoding.base.errors import InputError
+from encoding.base.hardware import peak_rss_mib
 from encoding.fit import FitDirectory, load_fit, study_rois
 from encoding.model.extremes import Extremes, update_extremes
 from features.collections import open_collection
@@ -395,7 +395,7 @@ def _write_outputs(result: TuningResult, coll, config: dict, streams, seconds_st
     cells = [[images[position[int(i)]] if i >= 0 else None for i in row] for row in index]
     titles = [f"voxel {v} · {roi}\n{space} · r = {r:.2f}"
               for v, roi, space, r in zip(result.voxels, result.roi, result.best_space, result.test_r)]
-    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    peak_mb = peak_rss_mib()
     summary = {
         **config,
         "voxels": [{"voxel": int(v), "roi": roi, "best_space": s, "test_r": float(r), "refit_test_r": float(rr)}

@@ -83,6 +83,15 @@ class DeviceCapabilities:
         return {**asdict(self), "flags": list(self.flags)}
 
 
+def peak_rss_mib() -> float:
+    """This process's peak resident memory so far, MiB (``ru_maxrss``: KiB on Linux, bytes on macOS)."""
+    import resource
+    import sys
+
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / (1024 * 1024 if sys.platform == "darwin" else 1024)
+
+
 def cpu_model() -> str:
     """The CPU's model name (/proc/cpuinfo on Linux, sysctl-free fallback elsewhere)."""
     info = _cpuinfo()

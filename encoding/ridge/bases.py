@@ -220,16 +220,17 @@ class FittedBases:
 
 
 def fitted_bases(X, splits, solver: str = "auto", chunk_size=None, *, device="cpu", dtype=torch.float32,
-                 progress=None, cv_path: str = "folds", n_targets: int = 1) -> FittedBases:
+                 progress=None, cv_path: str = "folds") -> FittedBases:
     """Z-score ``X`` (n, p), then the spectral bases of every split and of the refit (see :func:`resolve_solver`).
 
-    ``cv_path="identity"`` (dual form only) computes the refit's eigendecomposition
-    alone, no fold's (``full64`` keeps it in float64); ``"auto"`` resolves as
-    :func:`resolve_cv_path` for ``n_targets`` voxels.
+    ``cv_path`` is a resolved path (:func:`resolve_cv_path`): ``"identity"`` (dual form only) computes the
+    refit's eigendecomposition alone, no fold's (``full64`` keeps it in float64); the splits are checked where
+    they are scored (:func:`encoding.ridge.cv_identity.held_out_rows`).
     """
     solver = resolve_solver(solver, *X.shape)
-    cv_path = resolve_cv_path(cv_path, solver, X.shape[0], n_targets,
-                              identity_split_problem(splits, X.shape[0]) if cv_path != "folds" else None)
+    if cv_path not in ("folds", "identity"):
+        raise ValueError(f"fitted_bases takes a resolved cv_path, 'folds' or 'identity', got {cv_path!r}")
+    cv_path = resolve_cv_path(cv_path, solver, X.shape[0], 0)  # "identity" with another solver raises
     common = dict(device=device, dtype=dtype)
     if solver == "dual":
         zk = zscore_kernel(X, chunk_size, progress=progress, **common)
