@@ -44,8 +44,20 @@ from pathlib import Path
 from typing import Iterator, Mapping
 
 import numpy as np
+import torch
 
+# The workers' imports, at the top: a Dask worker's threads each importing these on first use raced (an
+# ImportError 'partially initialized module encoding.ridge.bases' under load); unpickling a task imports this
+# module once, under its own import lock, and with it all of these
 from encoding.base.errors import InputError
+from encoding.model.best_space import SpaceFit, select_best_space
+from encoding.ridge import default_alphas, kfold_splits
+from encoding.ridge.bases import fitted_bases
+from encoding.ridge.estimator import column_means, intercept, new_data_factor, predict_batched
+from encoding.ridge.kernels import compute_dtype
+from encoding.ridge.scores import cv_scores, most_regularised, refit, select_alphas, tie_tolerance
+from encoding.stats import pearson_r
+from features.store import open_store
 
 #: Fewest voxels in a batch: below this a task's scheduling overhead (~ms) outweighs its work.
 MIN_VOXEL_BATCH = 64
@@ -180,7 +192,6 @@ def _responses(study: str, split: str, voxels: np.ndarray) -> np.ndarray:
 
 def _column_means(Y: np.ndarray) -> np.ndarray:
     """The ridge's target means (:func:`encoding.ridge.column_means`), its error as the pipeline's."""
-    from encoding.ridge.estimator import column_means
 
     try:
         return column_means(Y)
@@ -194,13 +205,7 @@ def build_space(unit: SpaceUnit) -> SpaceBases:
     :func:`encoding.ridge.fitted_bases`, as :meth:`encoding.ridge.RidgeCV.fit`
     calls it, plus the test-side factor of its ``predict``.
     """
-    import torch
 
-    from encoding.ridge.kernels import compute_dtype
-    from encoding.ridge.bases import fitted_bases
-    from encoding.ridge import kfold_splits
-    from encoding.ridge.estimator import new_data_factor
-    from features.store import open_store
 
     start = time.perf_counter()
     X = open_store(unit.store).load(unit.space)
@@ -219,7 +224,6 @@ def build_space(unit: SpaceUnit) -> SpaceBases:
 
 def cv_batch(bases: SpaceBases, batch: VoxelBatch, alphas: np.ndarray, scoring: str = "r") -> BatchScores:
     """Fold-mean CV score (A, V_batch) of one voxel batch (:func:`encoding.ridge.cv_scores`; ``scoring`` r or r2)."""
-    from encoding.ridge.scores import cv_scores
 
     start = time.perf_counter()
     Y = _responses(batch.study, "train", batch.voxels)
@@ -237,9 +241,6 @@ def score_sums(*batches: BatchScores) -> np.ndarray:
 def refit_batch(bases: SpaceBases, batch: VoxelBatch, scores: BatchScores, alphas: np.ndarray,
                 shared_index: int | None) -> BatchFit:
     """Refit a batch at its alpha (``shared_index``, or each voxel's best when None); score it on test."""
-    from encoding.ridge.estimator import intercept, predict_batched
-    from encoding.ridge.scores import refit, select_alphas, tie_tolerance
-    from encoding.stats import pearson_r
 
     start = time.perf_counter()
     V = scores.mean_scores.shape[1]
@@ -328,8 +329,6 @@ def fit_spaces(
     ModelFit
         What :func:`encoding.model.best_space.fit_candidate_spaces` gives in one process.
     """
-    from encoding.model.best_space import select_best_space
-    from encoding.ridge import default_alphas
 
     study = str(Path(study).resolve())
     voxels = np.asarray(voxels, dtype=np.int64)
@@ -419,16 +418,13 @@ class _Graph:
 def _shared_index(score_sums: np.ndarray, grid: np.ndarray, n_voxels: int) -> int:
     """RidgeCV's shared alpha: the best voxel-mean score, ties to the larger alpha (float32's epsilon: stores hold
     float32 or float16 features, fitted in float32)."""
-    import torch
 
-    from encoding.ridge.scores import most_regularised, tie_tolerance
 
     return int(most_regularised((score_sums / n_voxels)[:, None], -grid, tie_tolerance(torch.float32))[0])
 
 
 def _space_fit(space: str, fits: list[BatchFit], info: SpaceInfo, grid: np.ndarray, alpha_per_voxel: bool):
     """One space's batches, in voxel order, as the single-process :class:`encoding.model.best_space.SpaceFit`."""
-    from encoding.model.best_space import SpaceFit
 
     parts = sorted(fits, key=lambda f: f.start)
     chosen = grid[np.concatenate([f.alpha_index for f in parts])]
