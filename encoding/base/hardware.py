@@ -92,6 +92,23 @@ def peak_rss_mib() -> float:
     return peak / (1024 * 1024 if sys.platform == "darwin" else 1024)
 
 
+def resident_mib() -> float | None:
+    """This process's resident memory now, MiB (Linux's /proc/self/statm; None where there is none)."""
+    try:
+        pages = int(Path("/proc/self/statm").read_text().split()[1])
+    except (OSError, IndexError, ValueError):
+        return None
+    return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+
+def total_memory_mib() -> float | None:
+    """The machine's physical memory, MiB (None where the OS does not say)."""
+    try:
+        return os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
 def cpu_model() -> str:
     """The CPU's model name (/proc/cpuinfo on Linux, sysctl-free fallback elsewhere)."""
     info = _cpuinfo()

@@ -64,13 +64,13 @@ def map_side_by_side(fn, items: list, device) -> list:
         return list(pool.map(fn, items))
 
 
-def _eigh(M: torch.Tensor):
+def eigh_psd(M: torch.Tensor):
     s, U = torch.linalg.eigh(M)  # reads the lower triangle only: no need to symmetrise
     # Rounding leaves null eigenvalues slightly negative; they are zero
     return s.clamp_min(0), U
 
 
-def _centred_block(M: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:
+def centred_block(M: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:
     """``M[rows][:, cols]`` with its row and column means removed (one copy)."""
     B = M[rows[:, None], cols]
     B -= B.mean(1, keepdim=True)
@@ -98,8 +98,8 @@ def dual_bases(K: torch.Tensor, splits, dtype=None) -> list[SpectralBasis]:
     def basis(split):
         train, test = split
         rows = _rows(train, K.shape[0], K.device)
-        s, U = _eigh(_centred_block(K64, rows, rows))
-        expand = U if test is None else _centred_block(K64, _rows(test, 0, K.device), rows) @ U
+        s, U = eigh_psd(centred_block(K64, rows, rows))
+        expand = U if test is None else centred_block(K64, _rows(test, 0, K.device), rows) @ U
         return SpectralBasis(s.to(dtype), U.T.to(dtype), expand.to(dtype), train, test)
 
     return map_side_by_side(basis, list(splits), K.device)
@@ -119,7 +119,7 @@ def primal_bases(Xz: torch.Tensor, splits, dtype=None) -> list[SpectralBasis]:
     def basis(split):
         train, test = split
         X_tr = centre(X64[_rows(train, Xz.shape[0], Xz.device)], 0)
-        s, W = _eigh(X_tr.T @ X_tr)
+        s, W = eigh_psd(X_tr.T @ X_tr)
         expand = W if test is None else centre(X64[_rows(test, 0, Xz.device)], 0) @ W
         return SpectralBasis(s.to(dtype), (X_tr @ W).T.to(dtype), expand.to(dtype), train, test)
 

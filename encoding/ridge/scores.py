@@ -79,7 +79,14 @@ class AlphaComponents:
     scale: np.ndarray | None = None
 
 
-def _alpha_components(basis: SpectralBasis, alphas, n_targets: int, rtol: float | None = None) -> AlphaComponents:
+def keeps_factored(Km: int, r: int, n_train: int, n_targets: int) -> bool:
+    """Whether a fold's ``Km`` component rows of rank ``r`` are cheaper kept factored (``Y^T project^T``, then
+    ``left``: ``r (Km + n_train)`` per voxel) than multiplied out once (``Km n_train`` per voxel, plus ``Km r
+    n_train`` once) for ``n_targets`` voxels."""
+    return r * (Km + n_train) * n_targets < Km * n_train * (n_targets + r)
+
+
+def alpha_components(basis: SpectralBasis, alphas, n_targets: int, rtol: float | None = None) -> AlphaComponents:
     """The :class:`AlphaComponents` of a fold's basis for ``n_targets`` voxels.
 
     ``rtol`` truncates the SVD; its default, ``sqrt(n_train) * eps`` of the
@@ -110,7 +117,7 @@ def _alpha_components(basis: SpectralBasis, alphas, n_targets: int, rtol: float 
     coef = (U[:, :K] * sigma[:K]).to(dtype)
     left = (basis.expand[None, :, :] * profiles[:, None, :]).reshape(-1, basis.expand.shape[1])
     (Km, r), n_train = left.shape, basis.project.shape[1]
-    if r * (Km + n_train) * n_targets < Km * n_train * (n_targets + r):
+    if keeps_factored(Km, r, n_train, n_targets):
         return AlphaComponents(coef, basis.project.T.contiguous(), left.T.contiguous(), scale)
     # Predictions ignore a constant added to the targets in exact arithmetic;
     # centring the rows keeps it so after rounding
@@ -221,7 +228,7 @@ def cv_scores(bases: Sequence[SpectralBasis], Y, alphas, *, y_mean=None, voxel_b
     y_mean = np.zeros(V, dtype=np_dtype) if y_mean is None else np.asarray(y_mean).astype(np_dtype)
     scores = np.zeros((len(bases), A, V))
     cross_sums, pp_sums = (np.zeros((len(bases), A, V)), np.zeros((len(bases), A, V))) if sums else (None, None)
-    comps = [_alpha_components(basis, alphas, n_targets or V) for basis in bases]
+    comps = [alpha_components(basis, alphas, n_targets or V) for basis in bases]
     # pp[a] = sum_kl c_ak c_al gram_kl: one product with the (K K, A) outer products
     coef_pairs = [(c.coef[:, :, None] * c.coef[:, None, :]).reshape(A, -1).T.contiguous() for c in comps]
     rows = [(_runs(b.train), _runs(b.test)) for b in bases]

@@ -32,7 +32,10 @@ def add_parser(subparsers) -> None:
     p.add_argument("--p", type=float, default=1e-3, help="significance threshold for test accuracy")
     p.add_argument("--device", default="cpu")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", required=True, type=Path)
+    p.add_argument("--out", type=Path, help="the fit directory to write (required unless --estimate)")
+    p.add_argument("--estimate", action="store_true",
+                   help="write nothing: run the stationarity filter, measure this machine (~10-40 s) and print the "
+                        "fit's predicted time and peak memory per space (p2v.fit.estimate)")
     add_dask(p)
     p.add_argument("--voxel-batch", metavar="N", type=int, default=None,
                    help="voxels per Dask task, and per matrix product in one process (default: the voxels spread "
@@ -61,8 +64,20 @@ def add_parser(subparsers) -> None:
 
 
 def run(args) -> int:
-    """Fit the study's voxels on the feature stores into ``args.out``."""
+    """Fit the study's voxels on the feature stores into ``args.out`` (or, with ``--estimate``, predict the fit)."""
+    from encoding.base.errors import InputError
     from p2v.fit.pipeline import fit_study
+
+    if args.estimate:
+        from p2v.fit.estimate import estimate_fit, format_estimate
+
+        est = estimate_fit(args.study, args.features, spaces=args.spaces, cv=args.cv, alphas=args.alphas,
+                           p_snr_threshold=args.p_snr, p_snr_from=args.p_snr_from, device=args.device,
+                           joint=args.joint, dask=bool(args.workers or args.scheduler))
+        print("\n".join(format_estimate(est)))
+        return 0
+    if args.out is None:
+        raise InputError("p2v fit needs --out (the fit directory to write), unless --estimate")
 
     fit_study(
         study=args.study,

@@ -47,6 +47,7 @@ import numpy as np
 
 from encoding.base.atomic import atomic_directory
 from encoding.base.errors import InputError
+from encoding.base.hardware import peak_rss_mib
 from encoding.base.sys_info import versions
 from encoding.base.tsv import write_tsv
 from encoding.model.best_space import ModelFit, fit_candidate_spaces
@@ -108,6 +109,8 @@ class Stationarity:
     fitted: np.ndarray  # indices of the stationary voxels
     note: np.ndarray  # (V,) object: why a voxel was excluded
     n_excluded: int
+    seconds: float = 0.0
+    peak_rss_mib: float = 0.0  # the process's, once the filter is done
 
 
 @dataclass
@@ -118,6 +121,7 @@ class SpaceFits:
     engine: str  # "single-process" | "dask"
     voxel_batch: int | None
     seconds: float
+    peak_rss_mib: dict | None = None  # per space, this process's peak once it is fitted (single-process only)
 
 
 def check_fit_inputs(study, feature_stores, out: Path, spaces, cv: int, alphas, voxel_batch, force: bool,
@@ -133,7 +137,7 @@ def check_fit_inputs(study, feature_stores, out: Path, spaces, cv: int, alphas, 
         raise InputError(f"--partition must be one of {', '.join(PARTITIONS)}, got {partition!r}")
     if joint and joint_iter < 1:
         raise InputError(f"--joint-iter must be at least 1, got {joint_iter}")
-    if out.exists() and not force:
+    if out is not None and out.exists() and not force:
         raise InputError("already exists; pass --force to overwrite", out)
     if p_snr_from not in P_SNR_SOURCES:
         raise InputError(f"--p-snr-from must be one of {', '.join(P_SNR_SOURCES)}, got {p_snr_from!r}")
@@ -158,6 +162,7 @@ def check_fit_inputs(study, feature_stores, out: Path, spaces, cv: int, alphas, 
 
 def stationarity_filter(study: Study, p_snr_threshold: float, say, p_snr_from: str = DEFAULT_P_SNR_FROM) -> Stationarity:
     """Steps 1-2: exclude unusable voxels, then keep those whose responses repeat (p_SNR from ``p_snr_from``)."""
+    start = time.perf_counter()
     R_train, R_test = study.responses_train, study.responses_test
     usable = usable_voxels(R_train) & usable_voxels(R_test)
     n_bad = int((~usable).sum())
@@ -180,7 +185,8 @@ def stationarity_filter(study: Study, p_snr_threshold: float, say, p_snr_from: s
     fitted = np.flatnonzero(stationary)
     if len(fitted) == 0:
         raise InputError(f"no voxel passes the stationarity filter (p_SNR < {p_snr_threshold:g})", study.path)
-    return Stationarity(usable, snr, p_snr, stationary, fitted, note, n_bad)
+    return Stationarity(usable, snr, p_snr, stationary, fitted, note, n_bad, time.perf_counter() - start,
+                        peak_rss_mib())
 
 
 def fit_candidates(inputs: FitInputs, fitted: np.ndarray, *, alphas, cv: int, alpha_per_voxel: bool, p_threshold: float,
@@ -210,13 +216,23 @@ def fit_candidates(inputs: FitInputs, fitted: np.ndarray, *, alphas, cv: int, al
             return X[: study.n_train], X[study.n_train:]
         return load
 
+    peaks = {}  # the process's peak resident memory once each space is fitted (MiB)
+
+    def started(space):
+        if peaks:
+            peaks[next(reversed(peaks))] = peak_rss_mib()
+        peaks[space] = None
+        say(f"  fitting {space} ({owner[space].load(space).shape[1]} features)")
+
     model = fit_candidate_spaces(
         {s: loader(s) for s in candidates}, Y_train, Y_test, alphas=alphas, cv=cv,
-        alpha_per_voxel=alpha_per_voxel, p_threshold=p_threshold, device=device,
-        progress=lambda s: say(f"  fitting {s} ({owner[s].load(s).shape[1]} features)"), voxel_batch=voxel_batch,
-        scoring=scoring,
+        alpha_per_voxel=alpha_per_voxel, p_threshold=p_threshold, device=device, progress=started,
+        voxel_batch=voxel_batch, scoring=scoring,
     )
-    return SpaceFits(model, "single-process", voxel_batch, time.perf_counter() - start)
+    peaks[next(reversed(peaks))] = peak_rss_mib()
+    for space, seconds in model.timings.items():
+        say(f"  {space}: {seconds:.1f} s, peak resident memory so far {peaks[space] / 1024:.2f} GiB")
+    return SpaceFits(model, "single-process", voxel_batch, time.perf_counter() - start, peaks)
 
 
 def mean_responses(study: Study, fitted: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -261,7 +277,10 @@ def fit_metadata(inputs: FitInputs, filt: Stationarity, fits: SpaceFits, *, alph
         "engine": fits.engine,
         "versions": versions(),
         "timings": {"fit_s": round(fits.seconds, 3), "total_s": None,
-                    "per_space_s": {s: round(t, 3) for s, t in model.timings.items()}},
+                    "per_space_s": {s: round(t, 3) for s, t in model.timings.items()},
+                    "filter_s": round(filt.seconds, 3), "filter_peak_rss_mib": round(filt.peak_rss_mib, 1),
+                    "per_space_peak_rss_mib": None if fits.peak_rss_mib is None else
+                    {s: round(v, 1) for s, v in fits.peak_rss_mib.items()}, "peak_rss_mib": None},
     }
     if joint is not None:
         meta["joint"] = joint.settings
@@ -317,6 +336,7 @@ def write_fit_directory(out: Path, study: Study, table: dict, model: ModelFit, m
         if study.mask is not None or study.mesh is not None:
             meta["best_space_codes"] = _write_volumes(tmp, study, table, model.spaces)
         meta["timings"]["total_s"] = round(time.perf_counter() - t0, 3)
+        meta["timings"]["peak_rss_mib"] = round(peak_rss_mib(), 1)
         (tmp / "fit.json").write_text(json.dumps(meta, indent=2) + "\n")
 
 
@@ -387,7 +407,7 @@ def fit_study(
     write_fit_directory(out, inputs.study, table, fits.model, meta, t0, force)
     n_significant = int(fits.model.significant.sum())
     say(f"wrote {out}: {n_significant} of {len(filt.fitted)} fitted voxels significant "
-        f"(p < {p_threshold:g}) in {time.perf_counter() - t0:.1f} s")
+        f"(p < {p_threshold:g}) in {time.perf_counter() - t0:.1f} s, peak resident memory {peak_rss_mib() / 1024:.2f} GiB")
     return out
 
 
