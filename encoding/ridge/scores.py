@@ -86,18 +86,16 @@ def keeps_factored(Km: int, r: int, n_train: int, n_targets: int) -> bool:
     return r * (Km + n_train) * n_targets < Km * n_train * (n_targets + r)
 
 
-def alpha_components(basis: SpectralBasis, alphas, n_targets: int, rtol: float | None = None) -> AlphaComponents:
-    """The :class:`AlphaComponents` of a fold's basis for ``n_targets`` voxels.
+@dataclass
+class _Profiles:
+    """The small half of :class:`AlphaComponents` (the SVD of the alpha profiles): built for every fold first."""
 
-    ``rtol`` truncates the SVD; its default, ``sqrt(n_train) * eps`` of the
-    basis' dtype, is the relative rounding error of the products that use the
-    components (sums over ``n_train`` rows), so the truncation stays below the
-    precision the predictions have anyway (measured: CV r within 1.1e-6 of
-    the untruncated components in float32, with 7-9 components instead of
-    10-11). ``expand diag(profile_k)`` (K m, r) is multiplied into ``project``
-    once when that is cheaper for ``n_targets`` voxels (the dual form), and
-    kept factored when the rank r is small (the primal form, few features).
-    """
+    coef: torch.Tensor  # (A, K)
+    profiles: torch.Tensor  # (K, r)
+    scale: np.ndarray  # (A,)
+
+
+def _alpha_profiles(basis: SpectralBasis, alphas, rtol: float | None = None) -> _Profiles:
     dtype = basis.expand.dtype
     rtol = math.sqrt(basis.project.shape[1]) * torch.finfo(dtype).eps if rtol is None else rtol
     s = basis.eigenvalues.double()
@@ -114,14 +112,32 @@ def alpha_components(basis: SpectralBasis, alphas, n_targets: int, rtol: float |
     reached = weight > 0
     # Unweighting: directions that do not reach the held-out rows get profile 0
     profiles = torch.where(reached, Vt[:K] / torch.where(reached, weight, 1.0), 0.0).to(dtype)
-    coef = (U[:, :K] * sigma[:K]).to(dtype)
-    left = (basis.expand[None, :, :] * profiles[:, None, :]).reshape(-1, basis.expand.shape[1])
+    return _Profiles((U[:, :K] * sigma[:K]).to(dtype), profiles, scale)
+
+
+def _components(basis: SpectralBasis, prof: _Profiles, n_targets: int) -> AlphaComponents:
+    left = (basis.expand[None, :, :] * prof.profiles[:, None, :]).reshape(-1, basis.expand.shape[1])
     (Km, r), n_train = left.shape, basis.project.shape[1]
     if keeps_factored(Km, r, n_train, n_targets):
-        return AlphaComponents(coef, basis.project.T.contiguous(), left.T.contiguous(), scale)
+        return AlphaComponents(prof.coef, basis.project.T.contiguous(), left.T.contiguous(), prof.scale)
     # Predictions ignore a constant added to the targets in exact arithmetic;
     # centring the rows keeps it so after rounding
-    return AlphaComponents(coef, None, centre(left @ basis.project, 1).T.contiguous(), scale)
+    return AlphaComponents(prof.coef, None, centre(left @ basis.project, 1).T.contiguous(), prof.scale)
+
+
+def alpha_components(basis: SpectralBasis, alphas, n_targets: int, rtol: float | None = None) -> AlphaComponents:
+    """The :class:`AlphaComponents` of a fold's basis for ``n_targets`` voxels.
+
+    ``rtol`` truncates the SVD; its default, ``sqrt(n_train) * eps`` of the
+    basis' dtype, is the relative rounding error of the products that use the
+    components (sums over ``n_train`` rows), so the truncation stays below the
+    precision the predictions have anyway (measured: CV r within 1.1e-6 of
+    the untruncated components in float32, with 7-9 components instead of
+    10-11). ``expand diag(profile_k)`` (K m, r) is multiplied into ``project``
+    once when that is cheaper for ``n_targets`` voxels (the dual form), and
+    kept factored when the rank r is small (the primal form, few features).
+    """
+    return _components(basis, _alpha_profiles(basis, alphas, rtol), n_targets)
 
 
 def _runs(index: np.ndarray) -> list[tuple[int, int, int]]:
@@ -228,19 +244,24 @@ def cv_scores(bases: Sequence[SpectralBasis], Y, alphas, *, y_mean=None, voxel_b
     y_mean = np.zeros(V, dtype=np_dtype) if y_mean is None else np.asarray(y_mean).astype(np_dtype)
     scores = np.zeros((len(bases), A, V))
     cross_sums, pp_sums = (np.zeros((len(bases), A, V)), np.zeros((len(bases), A, V))) if sums else (None, None)
-    comps = [alpha_components(basis, alphas, n_targets or V) for basis in bases]
-    # pp[a] = sum_kl c_ak c_al gram_kl: one product with the (K K, A) outer products
-    coef_pairs = [(c.coef[:, :, None] * c.coef[:, None, :]).reshape(A, -1).T.contiguous() for c in comps]
-    rows = [(_runs(b.train), _runs(b.test)) for b in bases]
+    # The components (K m x n per fold, the largest arrays of the CV) are built one fold at a time; their
+    # count, which sets the voxel batch, comes first from every fold's small SVD
+    profiles = [_alpha_profiles(basis, alphas) for basis in bases]
     # one batch of component predictions (batch x K m) near 32 MiB
-    batch_size = voxel_batch or max(64, 2**23 // max(c.left_t.shape[1] for c in comps))
-    bar = tqdm(total=V, disable=None if progress is None else not progress, leave=False, desc="ridge CV", unit="voxel")
-    for batch in voxel_batches(V, batch_size):
-        # voxels first (batch, n): every fold reads its rows as contiguous columns
-        Y_t = (column_view(Y, batch, device, dtype) - to_torch(y_mean[batch], device, dtype)).T.contiguous()
-        for f, (comp, pairs, (train, test)) in enumerate(zip(comps, coef_pairs, rows)):
-            K = comp.coef.shape[1]
-            first = comp.left_t if comp.right_t is None else comp.right_t
+    batch_size = voxel_batch or max(64, 2**23 // max(p.coef.shape[1] * b.expand.shape[0]
+                                                      for p, b in zip(profiles, bases)))
+    bar = tqdm(total=V * len(bases), disable=None if progress is None else not progress, leave=False,
+               desc="ridge CV", unit="voxel")
+    for f, (basis, prof) in enumerate(zip(bases, profiles)):
+        comp = _components(basis, prof, n_targets or V)
+        # pp[a] = sum_kl c_ak c_al gram_kl: one product with the (K K, A) outer products
+        pairs = (comp.coef[:, :, None] * comp.coef[:, None, :]).reshape(A, -1).T.contiguous()
+        train, test = _runs(basis.train), _runs(basis.test)
+        K = comp.coef.shape[1]
+        first = comp.left_t if comp.right_t is None else comp.right_t
+        for batch in voxel_batches(V, batch_size):
+            # voxels first (batch, n): the fold reads its rows as contiguous columns
+            Y_t = (column_view(Y, batch, device, dtype) - to_torch(y_mean[batch], device, dtype)).T.contiguous()
             G = _rows_times(Y_t, train, first)
             if comp.right_t is not None:
                 G = G @ comp.left_t
@@ -256,8 +277,9 @@ def cv_scores(bases: Sequence[SpectralBasis], Y, alphas, *, y_mean=None, voxel_b
             scores[f, :, batch] = score_from_sums(cross, pp, yy, scoring).T
             if sums:
                 cross_sums[f, :, batch], pp_sums[f, :, batch] = cross.T, pp.T
-        bar.update(Y_t.shape[0])
-    components = [c.coef.shape[1] for c in comps]
+            bar.update(Y_t.shape[0])
+        del comp, first, pairs
+    components = [p.coef.shape[1] for p in profiles]
     bar.close()
     return CVScores(scores, components, cross_sums, pp_sums)
 

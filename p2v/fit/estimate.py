@@ -141,7 +141,8 @@ def estimate_fit(
     est.filter_peak_bytes = max(filter_peak, resident + reading + responses)
     for space in inputs.candidates:
         X = inputs.owner[space].load(space)
-        cost = space_cost(st.n_train, st.n_test, X.shape[1], V, machine, folds=cv, itemsize=X.dtype.itemsize)
+        cost = space_cost(st.n_train, st.n_test, X.shape[1], V, machine, folds=cv, itemsize=X.dtype.itemsize,
+                          n_alphas=20 if alphas is None else len(alphas))
         est.spaces.append(SpaceEstimate(space, int(X.shape[1]), cost,
                                         resident + responses + cost.peak_bytes + cost.store_bytes))
     if joint:
