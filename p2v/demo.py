@@ -36,9 +36,9 @@ def run_demo(out: str | Path = "demo_out", preset: str = "small", seed: int = 0,
     from p2v.tuning import run_tuning
 
     if preset not in DEMO_PRESETS:  # before anything is written
-        raise InputError(f"p2v demo runs the presets {', '.join(DEMO_PRESETS)}, not {preset!r}: the demo's extraction "
-                         "and fits are not yet bounded in memory at nsd's 10,000 images (~20 GB of AlexNet features); "
-                         "simulate it with p2v simulate --preset nsd")
+        raise InputError(f"p2v demo runs the presets {', '.join(DEMO_PRESETS)}, not {preset!r}: at nsd's 10,000 images "
+                         "the seven-layer fit takes hours on a few cores (one layer ~26 min on 2, measured); run its "
+                         "steps: p2v simulate --preset nsd, p2v extract --dtype float16, then p2v fit --estimate first")
     out = Path(out)
     if out.exists():
         if not force:
