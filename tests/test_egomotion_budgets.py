@@ -78,3 +78,64 @@ def test_a_checkpoint_is_the_shorter_run_itself(scratch):
         short = fit(i)
         assert (long.at[i].train, long.at[i].test) == (short.train, short.test)
     assert (long.at[2].train, long.at[5].train) != (long.train, long.train)  # the checkpoints are not the end
+
+
+# ---------------------------------------------------------------- the stopping rule (issue 39, --until-fit)
+
+
+def test_keeps_fitting_decides_on_training_error_alone():
+    from features.egomotion.digits_evaluate import keeps_fitting
+
+    assert keeps_fitting(None, 0.05) and not keeps_fitting(None, 0.0)  # a first count goes on unless it fits
+    assert keeps_fitting(0.05, 0.03)  # 2 points better: double again
+    assert not keeps_fitting(0.0304, 0.0300)  # 0.04 points: no better
+    assert not keeps_fitting(0.05, 0.0)  # fitted
+
+
+def _frozen_run(doublings, iterations, labels_seed=0, n=200, checkpoints=()):
+    """A head on fixed features: separable (labels from the features) or not (labels_seed != 0: random labels)."""
+    import numpy as np
+    import torch
+
+    from features.egomotion.digits_evaluate import Training, finetune_frozen
+
+    rng = np.random.default_rng(0)
+    features = torch.as_tensor(rng.standard_normal((n + 100, 32)), dtype=torch.float32)
+    labels = features[:, :10].argmax(1).numpy() if labels_seed == 0 else \
+        np.random.default_rng(labels_seed).integers(0, 10, n + 100)
+    return finetune_frozen(features[:n], labels[:n], features[n:], labels[n:],
+                           Training(iterations, 32, 0.05, "sgd", "constant", doublings), seed=1,
+                           checkpoints=checkpoints)
+
+
+def test_the_stopping_rule_stops_where_a_plain_run_of_that_length_ends():
+    """Under the constant schedule a run the rule stops at c is a run of c iterations: same errors, bit for bit."""
+    ruled = _frozen_run(doublings=6, iterations=25)
+    assert 25 <= ruled.iterations < 25 * 2**6 and ruled.iterations in {25 * 2**k for k in range(7)}
+    plain = _frozen_run(doublings=0, iterations=ruled.iterations)
+    assert (ruled.test, ruled.train) == (plain.test, plain.train)
+    assert plain.iterations == ruled.iterations
+    # and where it stopped, the doubling before gained less than FIT_GAIN or the digits were fitted
+    from features.egomotion.budgets import FIT_GAIN
+
+    at = _frozen_run(doublings=0, iterations=ruled.iterations * 2,
+                     checkpoints=[ruled.iterations // 2, ruled.iterations]).at
+    before = at[ruled.iterations // 2].train if ruled.iterations > 25 else None
+    assert at[ruled.iterations].train == 0 or (before is not None and before - at[ruled.iterations].train < FIT_GAIN)
+
+
+def test_the_stopping_rule_doubles_while_the_head_does_not_fit():
+    """Random labels on 600 digits with a few iterations: the head keeps improving, so the rule goes on doubling,
+    and never past its cap."""
+    short = _frozen_run(doublings=2, iterations=4, labels_seed=7, n=600)
+    assert short.iterations == 16  # 4 -> 8 -> 16: the cap, each doubling still lowering the training error
+
+
+def test_the_stopping_rule_needs_the_constant_schedule():
+    from features.egomotion.digits_evaluate import Training, finetune_frozen
+    import numpy as np
+    import torch
+
+    x = torch.zeros(20, 4)
+    with pytest.raises(ValueError, match="constant"):
+        finetune_frozen(x, np.zeros(20, int), x, np.zeros(20, int), Training(5, 4, 0.01, "sgd", "warmup-step", 2), 0)

@@ -73,6 +73,14 @@ class Budget:
 # How the finetuning iterations that let BCNN-F500-D-Op, trained from scratch, fit its
 # labelled digits grow with their number (measured: finetune_iterations).
 FIT_EXPONENT = 0.6
+#: The stopping rule of issue 39 (``p2v egomotion finetune --until-fit``): from the rule's count, double the
+#: finetuning iterations while a doubling lowers the training error on the labelled digits by at least FIT_GAIN
+#: (0.1 points) and they are not all fitted, at most FIT_DOUBLINGS times (64x). One rule for every method, on training
+#: error only: measured (docs/egomotion_paper_mnist/head_fit/summary.md), SFA's heads need 2x / 4x / 8x / > 32x the
+#: count at 100 / 300 / 1K / 10K labels, egomotion's and scratch's 1-2x, so a fixed count fair to SFA would give
+#: scratch 32x what it needs.
+FIT_GAIN = 0.001
+FIT_DOUBLINGS = 6
 
 BUDGETS = {
     "quick": Budget(

@@ -19,6 +19,7 @@ import torch.nn.functional as F
 from tqdm.auto import tqdm
 
 from encoding.base.hardware import EXACT, FastPath
+from features.egomotion.budgets import FIT_GAIN
 from features.egomotion.networks import (
     DIGIT_SIZE,
     FINETUNE_TOP,
@@ -97,6 +98,9 @@ class Training:
     lr: float
     optimizer: str = "adam"
     schedule: str = "warmup-step"
+    # The stopping rule (issue 39; budgets.FIT_DOUBLINGS): 0 trains exactly ``iterations``; d > 0 trains until the
+    # labelled digits are fitted, doubling ``iterations`` at most d times (see :func:`keeps_fitting`)
+    doublings: int = 0
 
 
 @dataclass
@@ -106,16 +110,28 @@ class Errors:
     test: float
     train: float
     at: dict[int, Errors] = field(default_factory=dict)
+    iterations: int | None = None  # how many the run took (the stopping rule decides; else the training's)
 
 
-def _train_classifier(model, batch_fn, n: int, training: Training, generator, device, precision, after=None):
-    """Train ``model``; ``after(iterations_done)``, if given, is called after every step, in train mode."""
+def keeps_fitting(previous: float | None, current: float) -> bool:
+    """The stopping rule's one decision, on training error alone: train on (double the iterations) while the
+    labelled digits are not all fitted and the last doubling lowered the training error by at least
+    ``FIT_GAIN`` (a first count, ``previous`` None, goes on unless it fits)."""
+    if current == 0:
+        return False
+    return previous is None or previous - current >= FIT_GAIN
+
+
+def _train_classifier(model, batch_fn, n: int, training: Training, generator, device, precision, after=None) -> int:
+    """Train ``model``; ``after(iterations_done)``, if given, is called after every step, in train mode, and
+    stops the run by returning True. Returns the iterations run."""
     params = [p for p in model.parameters() if p.requires_grad]
     optimizer = make_optimizer(params, training.lr, training.optimizer)
     schedule = SCHEDULES[training.schedule]
     model.train()
     bs = min(training.batch_size, n)
-    iterations, lr = training.iterations, training.lr
+    iterations, lr = training.iterations * 2 ** training.doublings, training.lr
+    it = -1
     for it in range(iterations):
         schedule(optimizer, lr, it, iterations)
         idx = torch.randint(0, n, (bs,), generator=generator)
@@ -126,25 +142,41 @@ def _train_classifier(model, batch_fn, n: int, training: Training, generator, de
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
-        if after is not None:
-            after(it + 1)
+        if after is not None and after(it + 1):
+            break
     model.eval()
+    return it + 1
 
 
-def _checkpointed(model, checkpoints, iterations: int, errors) -> tuple[dict, Callable[[int], None] | None]:
+def _checkpointed(model, checkpoints, training: Training, errors) -> tuple[dict, Callable[[int], bool] | None]:
     """``(at, after)``: ``after`` fills ``at[i] = errors()`` (in eval mode, no gradient) at each checkpoint ``i``
-    below ``iterations``. The evaluation draws no random number, so under a schedule that ignores the run's
-    length ("constant") ``at[i]`` is what a run of ``i`` iterations gives."""
-    wanted = {int(c) for c in checkpoints if 0 < int(c) < iterations}
+    below the run's iterations, and applies the stopping rule (``training.doublings``) at ``iterations * 2^k``:
+    it returns True where :func:`keeps_fitting` says the labelled digits are fitted. The evaluation draws no random
+    number, so under a schedule that ignores the run's length ("constant") ``at[i]`` is what a run of ``i``
+    iterations gives, and so is a run the rule stops at ``i``: the rule needs that schedule."""
+    if training.doublings and training.schedule != "constant":
+        raise ValueError(f"the stopping rule (doublings={training.doublings}) needs the constant finetuning "
+                         f"schedule (a stopped run is then a run of that length), got {training.schedule!r}")
+    counts = {training.iterations * 2**k for k in range(training.doublings)}
+    wanted = {int(c) for c in checkpoints if 0 < int(c) < training.iterations * 2**training.doublings}
     at: dict[int, Errors] = {}
-    if not wanted:
+    if not wanted and not counts:
         return at, None
+    previous: list[float | None] = [None]
 
-    def after(done: int) -> None:
+    def after(done: int) -> bool:
+        if done not in wanted and done not in counts:
+            return False
+        model.eval()
+        e = errors()
+        model.train()
         if done in wanted:
-            model.eval()
-            at[done] = errors()
-            model.train()
+            at[done] = e
+        if done in counts:
+            if not keeps_fitting(previous[0], e.train):
+                return True
+            previous[0] = e.train
+        return False
 
     return at, after
 
@@ -174,10 +206,10 @@ def finetune_frozen(
         def errors() -> Errors:
             return Errors(_error(lambda i, j: model(xt[i:j]), len(yt), yt), _error(lambda i, j: model(xs[i:j]), len(y), y))
 
-        at, after = _checkpointed(model, checkpoints, training.iterations, errors)
-        _train_classifier(model, lambda idx: (xs[idx.to(device)], y[idx].to(device)), len(y), training, generator,
-                          device, EXACT, after)
-        return replace(errors(), at=at)
+        at, after = _checkpointed(model, checkpoints, training, errors)
+        done = _train_classifier(model, lambda idx: (xs[idx.to(device)], y[idx].to(device)), len(y), training,
+                                 generator, device, EXACT, after)
+        return replace(errors(), at=at, iterations=done)
 
 
 def train_scratch(
@@ -203,10 +235,11 @@ def train_scratch(
             return Errors(_error(lambda i, j: predict(test_images, i, j), len(yt), yt),
                           _error(lambda i, j: predict(train_images, i, j), len(y), y))
 
-        at, after = _checkpointed(model, checkpoints, training.iterations, errors)
-        _train_classifier(model, lambda idx: (to_memory_format(x[idx.to(device)], precision), y[idx].to(device)),
-                          len(y), training, generator, device, precision, after)
-        return replace(errors(), at=at)
+        at, after = _checkpointed(model, checkpoints, training, errors)
+        done = _train_classifier(model, lambda idx: (to_memory_format(x[idx.to(device)], precision),
+                                                     y[idx].to(device)), len(y), training, generator, device,
+                                 precision, after)
+        return replace(errors(), at=at, iterations=done)
 
 
 def finetune_digits(
@@ -263,7 +296,7 @@ def finetune_digits(
                                           run_seed, device)
                     extra = feature_seconds
                 result = FinetuneRun(method, int(n), r, float(err.test), len(test_labels),
-                                     time.perf_counter() - start + extra, trainings[n].iterations, float(err.train))
+                                     time.perf_counter() - start + extra, err.iterations, float(err.train))
                 results.append(result)
                 if on_run is not None:
                     on_run(result)

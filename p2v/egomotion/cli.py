@@ -138,6 +138,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "more for larger labelled sets: budgets.finetune_iterations)")
     p.add_argument("--batch-size", type=int, default=None)
     p.add_argument("--lr", type=float, default=None)
+    p.add_argument("--until-fit", action="store_true",
+                   help="digits: the stopping rule, one for every method: from each label budget's count, double "
+                        "the iterations while the training error on the labelled digits falls by >= 0.1 points and "
+                        "is not 0, at most 6 times (64x); needs the constant schedule of --protocol seed")
     _digit_data_args(p)
     _common(p, "output folder (finetune.csv, finetune.json)")
     p.set_defaults(func=_cmd_finetune)
@@ -208,8 +212,9 @@ def _cmd_finetune(a) -> int:
     run_finetune(FinetuneSettings(
         pretrained=a.pretrained, out=a.out, labels=a.labels, per_category=a.per_category, runs=a.runs,
         scratch=a.scratch, n_images=a.n_images, test_limit=a.test_limit, budget=a.budget, protocol=a.protocol,
-        iterations=a.iterations, batch_size=a.batch_size, lr=a.lr, mnist=a.mnist, download=a.download, seed=a.seed,
-        device=a.device, fast=a.fast, compute_dtype=a.compute_dtype, quiet=a.quiet, force=a.force,
+        iterations=a.iterations, batch_size=a.batch_size, lr=a.lr, until_fit=a.until_fit, mnist=a.mnist,
+        download=a.download, seed=a.seed, device=a.device, fast=a.fast, compute_dtype=a.compute_dtype, quiet=a.quiet,
+        force=a.force,
     ))
     return 0
 

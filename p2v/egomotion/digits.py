@@ -18,7 +18,7 @@ import torch
 
 from encoding.base.atomic import atomic_directory, atomic_file, resumable_directory
 from encoding.base.errors import InputError
-from features.egomotion.budgets import finetune_iterations, get_budget, get_protocol, run_precision
+from features.egomotion.budgets import FIT_DOUBLINGS, finetune_iterations, get_budget, get_protocol, run_precision
 from features.egomotion.digits_data import DigitData
 from features.egomotion.state_dicts import load_state
 from p2v.egomotion.files import read_json, say, write_csv, write_json
@@ -170,11 +170,13 @@ def finetune_digits_command(settings: FinetuneSettings, found: list[tuple[Path, 
     say(f"precision: {precision.describe()}")
     digits = _digit_sets(settings, found)
     bases = _pretrained_bases(found, settings.scratch)
-    trainings = _finetune_trainings(settings.iterations, budget, protocol, digits.n_labels)
+    trainings = _finetune_trainings(settings.iterations, budget, protocol, digits.n_labels, settings.until_fit)
     training_record = {str(n): asdict(t) for n, t in trainings.items()}
     iterations = ", ".join(f"{n}: {t.iterations}" for n, t in trainings.items())
-    say(f"finetuning {', '.join(bases.nets)}, {settings.runs} runs, iterations by label budget {iterations} (every "
-        f"method alike), testing on {len(digits.test_labels)} digits")
+    rule = (f"from, doubling until the labelled digits are fitted (at most {FIT_DOUBLINGS} times)"
+            if settings.until_fit else "every method alike")
+    say(f"finetuning {', '.join(bases.nets)}, {settings.runs} runs, iterations by label budget {iterations} ({rule}), "
+        f"testing on {len(digits.test_labels)} digits")
     resume_key = _resume_key(settings, found, digits, training_record, precision, list(bases.nets))
     with resumable_directory(settings.out, resume_key, force=settings.force) as work:
         progress_file = work / "runs.json"
@@ -247,13 +249,17 @@ def _pretrained_bases(found: list[tuple[Path, dict]], scratch: bool) -> Pretrain
     return PretrainedBases(nets, seconds)
 
 
-def _finetune_trainings(iterations: int | None, budget, protocol, n_labels: list[int]) -> dict:
+def _finetune_trainings(iterations: int | None, budget, protocol, n_labels: list[int], until_fit: bool = False) -> dict:
     """The training of each label budget: exactly ``iterations`` when given, else the budget's rule (more
-    iterations for larger labelled sets: :func:`features.egomotion.budgets.finetune_iterations`)."""
+    iterations for larger labelled sets: :func:`features.egomotion.budgets.finetune_iterations`); ``until_fit``
+    starts the stopping rule there (:data:`features.egomotion.budgets.FIT_DOUBLINGS`)."""
     from features.egomotion.digits_evaluate import Training
 
+    if until_fit and protocol.finetune_schedule != "constant":
+        raise InputError(f"--until-fit needs a constant finetuning schedule (--protocol seed); protocol "
+                         f"{protocol.name!r} has {protocol.finetune_schedule!r}")
     return {n: Training(iterations or finetune_iterations(budget, n), budget.finetune_batch, budget.finetune_lr,
-                        protocol.optimizer, protocol.finetune_schedule)
+                        protocol.optimizer, protocol.finetune_schedule, FIT_DOUBLINGS if until_fit else 0)
             for n in n_labels}
 
 

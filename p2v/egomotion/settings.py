@@ -37,6 +37,9 @@ class FinetuneSettings:
         Digits: override the budget's finetuning iterations (exactly this many at every label budget) and batch.
     lr : float or None
         Digits: override the budget's finetuning learning rate.
+    until_fit : bool
+        Digits: the stopping rule (issue 39): from each label budget's count, double the iterations while the
+        training error falls by >= 0.1 points and is not 0, at most ``budgets.FIT_DOUBLINGS`` times.
     mnist : Path or None
         Digits: folder of the MNIST IDX files (None: scikit-learn's digits).
     download : bool
@@ -68,6 +71,7 @@ class FinetuneSettings:
     iterations: int | None = None
     batch_size: int | None = None
     lr: float | None = None
+    until_fit: bool = False
     mnist: Path | None = None
     download: bool = False
     seed: int = 0
