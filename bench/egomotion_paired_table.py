@@ -3,7 +3,9 @@ difference from scratch (the same label draw and seed, run by run), beside the s
 
     .venv/bin/python bench/egomotion_paired_table.py A/finetune.csv [B/finetune.csv ...]
 
-Each file's rows (method, n_labels, run, error, iterations, train_error) are pooled; a method's row gives mean ± sd
+Each file's rows (method, n_labels, run, error, iterations, train_error) are pooled, a later file's replacing an
+earlier one's for the same method, budget and run (so pass scratch's file first where it also holds another net's
+rows); a method's row gives mean ± sd
 over runs, the iterations the runs took and their training error; its difference from scratch is per run, in
 points, where both have that run.
 """
