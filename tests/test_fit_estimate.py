@@ -22,9 +22,9 @@ MACHINE = Machine(gemm_flops=50e9, gemm64_flops=25e9, zscore_values=5e7, gather_
 
 @pytest.fixture
 def fixed_machine(monkeypatch):
-    import encoding.ridge.cost
+    import p2v.fit.estimate
 
-    monkeypatch.setattr(encoding.ridge.cost, "measure_machine", lambda *a, **k: MACHINE)
+    monkeypatch.setattr(p2v.fit.estimate, "measure_machine", lambda *a, **k: MACHINE)
 
 
 def test_estimate_writes_nothing_and_predicts_the_fits_own_voxels_and_spaces(tiny_job, tmp_path, capsys,

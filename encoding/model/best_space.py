@@ -16,6 +16,7 @@ from typing import Callable, Mapping
 
 import numpy as np
 
+from encoding.base.hardware import peak_rss_mib
 from encoding.ridge import RidgeCV
 from encoding.stats import correlation_p_value, explained_variance, pearson_r
 
@@ -32,6 +33,7 @@ class SpaceFit:
     solver: str
     seconds: float
     cv_path: str = "folds"  # how CV found each fold's fit (RidgeCV.cv_path_: "folds" or "identity")
+    peak_rss_mib: float | None = None  # the fitting process's peak resident memory once this space is fitted
 
 
 @dataclass
@@ -83,6 +85,7 @@ def _fit_space(
         solver=str(getattr(ridge, "solver_", "")),
         seconds=time.perf_counter() - start,
         cv_path=str(getattr(ridge, "cv_path_", "folds")),
+        peak_rss_mib=peak_rss_mib(),
     )
 
 

@@ -167,8 +167,8 @@ def space_cost(n: int, n_test: int, p: int, n_voxels: int, machine: Machine, *, 
             bases = 2 * n * n * (F32 + F64) + A * folds * m_fold * m_fold * F64
         # the kernel (float32) and the bases stay; on top, by phase: the column chunks, the float64 kernel and
         # two eigendecompositions, one fold's alpha components (left, its product, their copies)
-        components = 0 if cv_path == "identity" else 3 * K * m_fold * n_fold * F32
-        peak = n * n * F32 + bases + max(chunk_bytes, n * n * F64 + eigh_work, components) + 2 ** 25
+        component_bytes = 0 if cv_path == "identity" else 3 * K * m_fold * n_fold * F32
+        peak = n * n * F32 + bases + max(chunk_bytes, n * n * F64 + eigh_work, component_bytes) + 2 ** 25
     else:
         r = p
         seconds = {
@@ -180,6 +180,6 @@ def space_cost(n: int, n_test: int, p: int, n_voxels: int, machine: Machine, *, 
         }
         eigh_work = 2 * 4 * p * p * F64
         bases = (folds + 1) * (p * n_fold + p * m_fold + p) * F32 + p * p * F32
-        components = 3 * K * m_fold * p * F32
-        peak = (n + m) * p * F32 + bases + max(n * p * F64 + eigh_work, components) + 2 ** 25
+        component_bytes = 3 * K * m_fold * p * F32
+        peak = (n + m) * p * F32 + bases + max(n * p * F64 + eigh_work, component_bytes) + 2 ** 25
     return SpaceCost(solver, cv_path, seconds, int(peak), int((n + m) * p * itemsize))

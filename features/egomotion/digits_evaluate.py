@@ -162,9 +162,10 @@ def _checkpointed(model, checkpoints, training: Training, errors) -> tuple[dict,
     at: dict[int, Errors] = {}
     if not wanted and not counts:
         return at, None
-    previous: list[float | None] = [None]
+    previous: float | None = None  # the training error at the last count of the rule
 
     def after(done: int) -> bool:
+        nonlocal previous
         if done not in wanted and done not in counts:
             return False
         model.eval()
@@ -173,9 +174,9 @@ def _checkpointed(model, checkpoints, training: Training, errors) -> tuple[dict,
         if done in wanted:
             at[done] = e
         if done in counts:
-            if not keeps_fitting(previous[0], e.train):
+            if not keeps_fitting(previous, e.train):
                 return True
-            previous[0] = e.train
+            previous = e.train
         return False
 
     return at, after

@@ -192,7 +192,6 @@ def _responses(study: str, split: str, voxels: np.ndarray) -> np.ndarray:
 
 def _column_means(Y: np.ndarray) -> np.ndarray:
     """The ridge's target means (:func:`encoding.ridge.column_means`), its error as the pipeline's."""
-
     try:
         return column_means(Y)
     except ValueError:
@@ -205,8 +204,6 @@ def build_space(unit: SpaceUnit) -> SpaceBases:
     :func:`encoding.ridge.fitted_bases`, as :meth:`encoding.ridge.RidgeCV.fit`
     calls it, plus the test-side factor of its ``predict``.
     """
-
-
     start = time.perf_counter()
     X = open_store(unit.store).load(unit.space)
     X_train, X_test = X[: unit.n_train], X[unit.n_train:]
@@ -224,7 +221,6 @@ def build_space(unit: SpaceUnit) -> SpaceBases:
 
 def cv_batch(bases: SpaceBases, batch: VoxelBatch, alphas: np.ndarray, scoring: str = "r") -> BatchScores:
     """Fold-mean CV score (A, V_batch) of one voxel batch (:func:`encoding.ridge.cv_scores`; ``scoring`` r or r2)."""
-
     start = time.perf_counter()
     Y = _responses(batch.study, "train", batch.voxels)
     # the whole batch in one product, as RidgeCV does with voxel_batch set to this batch's size
@@ -241,7 +237,6 @@ def score_sums(*batches: BatchScores) -> np.ndarray:
 def refit_batch(bases: SpaceBases, batch: VoxelBatch, scores: BatchScores, alphas: np.ndarray,
                 shared_index: int | None) -> BatchFit:
     """Refit a batch at its alpha (``shared_index``, or each voxel's best when None); score it on test."""
-
     start = time.perf_counter()
     V = scores.mean_scores.shape[1]
     if shared_index is None:  # RidgeCV's rule, ties included
@@ -329,7 +324,6 @@ def fit_spaces(
     ModelFit
         What :func:`encoding.model.best_space.fit_candidate_spaces` gives in one process.
     """
-
     study = str(Path(study).resolve())
     voxels = np.asarray(voxels, dtype=np.int64)
     if voxels.size == 0:
@@ -418,14 +412,11 @@ class _Graph:
 def _shared_index(score_sums: np.ndarray, grid: np.ndarray, n_voxels: int) -> int:
     """RidgeCV's shared alpha: the best voxel-mean score, ties to the larger alpha (float32's epsilon: stores hold
     float32 or float16 features, fitted in float32)."""
-
-
     return int(most_regularised((score_sums / n_voxels)[:, None], -grid, tie_tolerance(torch.float32))[0])
 
 
 def _space_fit(space: str, fits: list[BatchFit], info: SpaceInfo, grid: np.ndarray, alpha_per_voxel: bool):
     """One space's batches, in voxel order, as the single-process :class:`encoding.model.best_space.SpaceFit`."""
-
     parts = sorted(fits, key=lambda f: f.start)
     chosen = grid[np.concatenate([f.alpha_index for f in parts])]
     return SpaceFit(

@@ -25,6 +25,7 @@ from typing import Sequence
 
 from encoding.base.hardware import peak_rss_mib, resident_mib, total_memory_mib
 from encoding.reliability.p_snr_sources import DEFAULT_P_SNR_FROM
+from encoding.ridge.cost import Machine, SpaceCost, measure_machine, space_cost
 
 GIB = 2**30
 
@@ -33,7 +34,7 @@ GIB = 2**30
 class SpaceEstimate:
     space: str
     n_features: int
-    cost: "encoding.ridge.cost.SpaceCost"  # noqa: F821
+    cost: SpaceCost
     peak_bytes: int  # of the process while this space is fitted
 
 
@@ -46,7 +47,7 @@ class FitEstimate:
     n_voxels: int  # fitted: passing the stationarity filter
     filter_seconds: float
     filter_peak_bytes: int
-    machine: "encoding.ridge.cost.Machine"  # noqa: F821
+    machine: Machine
     spaces: list[SpaceEstimate] = field(default_factory=list)
     not_covered: list[str] = field(default_factory=list)
 
@@ -119,7 +120,6 @@ def estimate_fit(
     say=print,
 ) -> FitEstimate:
     """Predict ``p2v fit``'s time and peak memory (see the module docstring); ``machine`` skips the measurement."""
-    from encoding.ridge.cost import measure_machine, space_cost
     from p2v.fit.pipeline import check_fit_inputs, stationarity_filter
 
     inputs = check_fit_inputs(study, feature_stores, None, spaces, cv, alphas, None, False, joint)
@@ -127,7 +127,6 @@ def estimate_fit(
     start = time.perf_counter()
     filt = stationarity_filter(st, p_snr_threshold, say, p_snr_from)
     filter_seconds = time.perf_counter() - start
-    filter_peak = int(peak_rss_mib() * 2**20)
     resident = int((resident_mib() or peak_rss_mib()) * 2**20)
     if machine is None:
         say("measuring this machine ...")
@@ -137,8 +136,8 @@ def estimate_fit(
     # mean_responses reads the fitted voxels' presentations as float32 (a temporary), and keeps the means
     responses = (st.n_train + st.n_test) * V * 4
     reading = (reps_train * st.n_train + reps_test * st.n_test) * V * 4
+    filter_peak = max(int(peak_rss_mib() * 2**20), resident + reading + responses)
     est = FitEstimate(st.n_train, st.n_test, V, filter_seconds, filter_peak, machine)
-    est.filter_peak_bytes = max(filter_peak, resident + reading + responses)
     for space in inputs.candidates:
         X = inputs.owner[space].load(space)
         cost = space_cost(st.n_train, st.n_test, X.shape[1], V, machine, folds=cv, itemsize=X.dtype.itemsize,

@@ -121,7 +121,6 @@ class SpaceFits:
     engine: str  # "single-process" | "dask"
     voxel_batch: int | None
     seconds: float
-    peak_rss_mib: dict | None = None  # per space, this process's peak once it is fitted (single-process only)
 
 
 def check_fit_inputs(study, feature_stores, out: Path, spaces, cv: int, alphas, voxel_batch, force: bool,
@@ -216,23 +215,15 @@ def fit_candidates(inputs: FitInputs, fitted: np.ndarray, *, alphas, cv: int, al
             return X[: study.n_train], X[study.n_train:]
         return load
 
-    peaks = {}  # the process's peak resident memory once each space is fitted (MiB)
-
-    def started(space):
-        if peaks:
-            peaks[next(reversed(peaks))] = peak_rss_mib()
-        peaks[space] = None
-        say(f"  fitting {space} ({owner[space].load(space).shape[1]} features)")
-
     model = fit_candidate_spaces(
         {s: loader(s) for s in candidates}, Y_train, Y_test, alphas=alphas, cv=cv,
-        alpha_per_voxel=alpha_per_voxel, p_threshold=p_threshold, device=device, progress=started,
-        voxel_batch=voxel_batch, scoring=scoring,
+        alpha_per_voxel=alpha_per_voxel, p_threshold=p_threshold, device=device,
+        progress=lambda s: say(f"  fitting {s} ({owner[s].load(s).shape[1]} features)"), voxel_batch=voxel_batch,
+        scoring=scoring,
     )
-    peaks[next(reversed(peaks))] = peak_rss_mib()
-    for space, seconds in model.timings.items():
-        say(f"  {space}: {seconds:.1f} s, peak resident memory so far {peaks[space] / 1024:.2f} GiB")
-    return SpaceFits(model, "single-process", voxel_batch, time.perf_counter() - start, peaks)
+    for space, fit in model.per_space.items():
+        say(f"  {space}: {fit.seconds:.1f} s, peak resident memory so far {fit.peak_rss_mib / 1024:.2f} GiB")
+    return SpaceFits(model, "single-process", voxel_batch, time.perf_counter() - start)
 
 
 def mean_responses(study: Study, fitted: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -246,6 +237,7 @@ def fit_metadata(inputs: FitInputs, filt: Stationarity, fits: SpaceFits, *, alph
                  joint: JointFit | None = None, p_snr_from: str = DEFAULT_P_SNR_FROM, scoring: str = "r") -> dict:
     """``fit.json``: what was fitted, how, with which versions and how long it took (and the joint model's settings)."""
     study, model = inputs.study, fits.model
+    peaks = {s: f.peak_rss_mib for s, f in model.per_space.items()}  # None on Dask: the workers hold the memory
     meta = {
         "study": str(Path(study.path).resolve()),
         "study_name": study.name,
@@ -279,8 +271,8 @@ def fit_metadata(inputs: FitInputs, filt: Stationarity, fits: SpaceFits, *, alph
         "timings": {"fit_s": round(fits.seconds, 3), "total_s": None,
                     "per_space_s": {s: round(t, 3) for s, t in model.timings.items()},
                     "filter_s": round(filt.seconds, 3), "filter_peak_rss_mib": round(filt.peak_rss_mib, 1),
-                    "per_space_peak_rss_mib": None if fits.peak_rss_mib is None else
-                    {s: round(v, 1) for s, v in fits.peak_rss_mib.items()}, "peak_rss_mib": None},
+                    "per_space_peak_rss_mib": None if None in peaks.values() else
+                    {s: round(v, 1) for s, v in peaks.items()}, "peak_rss_mib": None},
     }
     if joint is not None:
         meta["joint"] = joint.settings
